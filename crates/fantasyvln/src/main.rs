@@ -43,6 +43,11 @@ enum Command {
         #[command(subcommand)]
         cmd: cmd::model::Cmd,
     },
+    /// The trained policy: per-call latency per mode and history length, frame cache on/off.
+    Policy {
+        #[command(subcommand)]
+        cmd: cmd::policy::Cmd,
+    },
 }
 
 fn main() {
@@ -57,6 +62,7 @@ fn main() {
     let result = match cli.command {
         Command::Sim { cmd } => cmd::sim::run(cmd),
         Command::Eval(args) => cmd::eval::run(args),
+        Command::Policy { cmd } => cmd::policy::run(cmd),
         Command::Metrics(args) => cmd::metrics::run(args),
         Command::Var { cmd } => cmd::var::run(cmd),
         Command::Model { cmd } => cmd::model::run(cmd),

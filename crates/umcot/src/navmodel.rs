@@ -60,6 +60,12 @@ pub struct ModelSpec {
     /// indistinguishable until training separates them. 0 keeps the plain mean init.
     #[serde(default)]
     pub new_rows_noise: f64,
+    /// LoRA on the vision tower too (patch embedding, blocks, merger). The paper keeps a
+    /// pretrained tower frozen (LoRA on the merger optional); a random-init base (`tiny`) has no
+    /// useful frozen features, so it learns them through these adapters. Training then encodes
+    /// the frames in the graph of every step instead of once.
+    #[serde(default)]
+    pub lora_vision: bool,
 }
 
 fn default_dtype() -> String {
@@ -79,6 +85,7 @@ impl ModelSpec {
             lora_dropout: 0.0,
             dtype: default_dtype(),
             new_rows_noise: 0.02,
+            lora_vision: false,
         }
     }
 
@@ -95,12 +102,14 @@ impl ModelSpec {
         }
     }
 
-    /// The LoRA configuration: all linear layers of the language model.
+    /// The LoRA configuration: all linear layers of the language model (and of the vision
+    /// tower with `lora_vision`).
     pub fn lora(&self) -> LoraConfig {
         LoraConfig {
             r: self.lora_r,
             alpha: self.lora_alpha,
             dropout: self.lora_dropout,
+            include_vision: self.lora_vision,
             ..LoraConfig::default()
         }
     }
@@ -258,7 +267,8 @@ impl NavModel {
             add_row_noise(&vocab, spec.new_rows_noise, spec.seed)?;
             vocab.install(&mut model)?;
         }
-        apply_lora(model.model.linears_mut(), &spec.lora(), spec.seed)?;
+        // Per-layer seeds: the language-model adapters do not depend on `lora_vision`.
+        apply_lora(model.linears_mut(), &spec.lora(), spec.seed)?;
         Ok(NavModel::assemble(
             spec.clone(),
             model,
@@ -471,9 +481,17 @@ impl NavModel {
             ForwardMode::Inference
         };
         self.set_training(grad);
+        let encoded = match &batch.pixels {
+            Some(p) if batch.image_embeds.is_none() => Some(self.model.encode_images(
+                &p.to_dtype(self.model.dtype())?,
+                &batch.grids,
+                mode,
+            )?),
+            _ => None,
+        };
         let inp = ForwardInput {
             input_ids: &batch.input_ids,
-            image_embeds: batch.image_embeds.as_ref(),
+            image_embeds: batch.image_embeds.as_ref().or(encoded.as_ref()),
             position_ids: &batch.position_ids,
             attention_mask: None,
         };
@@ -493,6 +511,11 @@ pub struct SeqBatch {
     pub position_ids: Tensor,
     /// Image embeddings of all sequences, in order.
     pub image_embeds: Option<Tensor>,
+    /// Or the images' patches (`[N, patch_dim]`, all sequences in order), encoded by the vision
+    /// tower inside the forward (trainable vision adapters).
+    pub pixels: Option<Tensor>,
+    /// Grids of all images of the batch, in order.
+    pub grids: Vec<Grid>,
     /// Flat indices `b * L + t` of the positions whose logits are needed.
     pub rows: Tensor,
 }
@@ -505,6 +528,8 @@ pub struct SeqInput<'a> {
     pub grids: &'a [Grid],
     /// `[N, hidden]` merged embeddings of the images.
     pub image_embeds: Option<&'a Tensor>,
+    /// Or their patches `[n_patches, patch_dim]` (see [`SeqBatch::pixels`]).
+    pub pixels: Option<&'a Tensor>,
     /// Positions `t` whose logits are needed.
     pub rows: &'a [usize],
 }
@@ -523,6 +548,8 @@ pub fn build_batch(nav: &NavModel, seqs: &[SeqInput<'_>]) -> Result<SeqBatch> {
     let mut ropes = Vec::with_capacity(seqs.len());
     let mut rows = Vec::new();
     let mut embeds = Vec::new();
+    let mut pixels = Vec::new();
+    let mut grids = Vec::new();
     for (b, s) in seqs.iter().enumerate() {
         let mut r = nav.model.rope_index(s.ids, None, s.grids)?;
         let next = r
@@ -542,17 +569,25 @@ pub fn build_batch(nav: &NavModel, seqs: &[SeqInput<'_>]) -> Result<SeqBatch> {
         if let Some(e) = s.image_embeds {
             embeds.push(e.clone());
         }
+        if let Some(p) = s.pixels {
+            pixels.push(p.clone());
+        }
+        grids.extend_from_slice(s.grids);
     }
-    let image_embeds = if embeds.is_empty() {
-        None
-    } else {
-        Some(Tensor::cat(&embeds, 0)?)
+    let cat = |xs: Vec<Tensor>| -> Result<Option<Tensor>> {
+        Ok(if xs.is_empty() {
+            None
+        } else {
+            Some(Tensor::cat(&xs, 0)?)
+        })
     };
     let n = rows.len();
     Ok(SeqBatch {
         input_ids: Tensor::from_vec(ids, (seqs.len(), l), dev)?,
         position_ids: qwen25vl::rope::batch_position_ids(&ropes, dev)?,
-        image_embeds,
+        image_embeds: cat(embeds)?,
+        pixels: cat(pixels)?,
+        grids,
         rows: Tensor::from_vec(rows, n, dev)?,
     })
 }

@@ -91,9 +91,37 @@ impl PolicyAgent {
         }
     }
 
+    /// The agent's settings, to change between episodes (mode, frame cache, CoT budget).
+    pub fn options_mut(&mut self) -> &mut PolicyOptions {
+        &mut self.opts
+    }
+
     /// Number of history frames the next prompt would carry.
     pub fn history_len(&self) -> usize {
         self.history.len()
+    }
+
+    /// Times one model call with `history` as the history frames and `views` as the current
+    /// observation, as a step of an episode would run it: with the frame cache on, the history
+    /// frames are embedded beforehand (they were current views or history at earlier steps), so
+    /// the call encodes only the three new views; with it off, the call encodes all of them.
+    /// Returns the seconds of the call and the actions it decided.
+    pub fn time_call(
+        &mut self,
+        instruction: &str,
+        history: &[RgbImage],
+        views: &lhvln::Views,
+    ) -> Result<(f64, Vec<Action>)> {
+        self.instruction = instruction.to_string();
+        self.history = history.iter().cloned().collect();
+        self.nav.clear_cache();
+        if self.opts.cache_frames && !history.is_empty() {
+            let frames: Vec<&RgbImage> = history.iter().collect();
+            self.nav.embed_frames(&frames)?;
+        }
+        let t0 = Instant::now();
+        let actions = self.decide(views, 0)?;
+        Ok((t0.elapsed().as_secs_f64(), actions))
     }
 
     /// Decides the next chunk of actions from the current views.

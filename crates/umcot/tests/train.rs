@@ -35,6 +35,13 @@ fn put(w: &mut StoreWriter, img: &RgbImage) -> Result<ImageRef> {
 
 /// Writes a store of `n` samples whose actions are determined by the current front view.
 fn synthetic_store(dir: &Path, n: usize) -> Result<()> {
+    synthetic_store_with(dir, n, false)
+}
+
+/// As [`synthetic_store`]; with `mirrored`, samples come in pairs with the same views and prompt
+/// and mirrored turns (left, left, forward vs right, right, forward), told apart only by their
+/// reasoning.
+fn synthetic_store_with(dir: &Path, n: usize, mirrored: bool) -> Result<()> {
     let manifest = Manifest {
         version: umcot::store::STORE_VERSION,
         source: "synthetic".into(),
@@ -62,19 +69,26 @@ fn synthetic_store(dir: &Path, n: usize) -> Result<()> {
     ];
     let mut samples = Vec::new();
     for i in 0..n {
-        let a = kinds[i % 4];
+        let a = if mirrored {
+            [Action::TurnLeft, Action::TurnRight][i % 2]
+        } else {
+            kinds[i % 4]
+        };
+        let look = if mirrored { Action::MoveForward } else { a };
         let actions = if a == Action::Stop {
             vec![Action::Stop]
         } else {
             vec![a, a, Action::MoveForward]
         };
-        let history = (0..i % 3)
+        let pair = if mirrored { i / 2 } else { i };
+        let history = (0..pair % 3)
             .map(|k| put(&mut w, &frame(Action::MoveForward, 10 * k as u8)))
             .collect::<Result<Vec<_>>>()?;
+        let shade = if mirrored { 7 * pair as u8 } else { 0 };
         let current = vec![
-            put(&mut w, &frame(a, 1))?,
-            put(&mut w, &frame(a, 2))?,
-            put(&mut w, &frame(a, 3))?,
+            put(&mut w, &frame(look, 1 + shade))?,
+            put(&mut w, &frame(look, 2 + shade))?,
+            put(&mut w, &frame(look, 3 + shade))?,
         ];
         let future = actions
             .iter()
@@ -97,7 +111,7 @@ fn synthetic_store(dir: &Path, n: usize) -> Result<()> {
             current,
             future,
             actions: actions.clone(),
-            stop_count: i % 2,
+            stop_count: pair % 2,
             current_folder: "0_stop_for_start".into(),
             end_folder: "3_forward_for_sofa".into(),
             tcot: Some(format!(
@@ -207,10 +221,51 @@ fn resume_reproduces_an_uninterrupted_run() -> Result<()> {
     Ok(())
 }
 
+/// Mean `KL(P || Q)` of the last `n` iterations of a run.
+fn tail_kl(metrics: &Path, n: usize) -> Result<f64> {
+    let l = losses(metrics)?;
+    let kl: Vec<f64> = l[l.len() - n..]
+        .iter()
+        .map(|x| x.3.expect("align_kl recorded"))
+        .collect();
+    Ok(kl.iter().sum::<f64>() / n as f64)
+}
+
+/// With `alignment = paper` the CoT branches' action distributions move to the non-CoT targets
+/// on the tiny model, and without it they do not. The store pairs samples with the same views and
+/// prompt but mirrored actions (left vs right): the non-CoT branch cannot tell them apart and
+/// settles near 50/50, while the CoT branches read the action off their own reasoning (text and
+/// VAR tokens name it). Trained on the ground truth (`none`) they grow confident and far from the
+/// non-CoT targets; aligned (`paper`) they stay close to them.
+#[test]
+fn paper_alignment_pulls_the_cot_branches_to_the_non_cot_targets() -> Result<()> {
+    let tmp = tempfile::tempdir()?;
+    let store = tmp.path().join("samples");
+    synthetic_store_with(&store, 4, true)?;
+    let mut kl = Vec::new();
+    for (name, alignment) in [("paper", Alignment::Paper), ("none", Alignment::None)] {
+        let mut cfg = config(&store, &tmp.path().join(name), 40, alignment);
+        cfg.train.lr = 1e-2;
+        cfg.train.batch_size = 4;
+        cfg.train.checkpoint_every = 0;
+        cfg.model.new_rows_noise = 1.0;
+        let report = train(&cfg, RunOptions::default())?;
+        kl.push(tail_kl(&report.metrics, 5)?);
+    }
+    let (paper, none) = (kl[0], kl[1]);
+    assert!(
+        none > 0.02,
+        "the unaligned CoT branches stayed near the non-CoT targets (KL {none})"
+    );
+    assert!(
+        paper < 0.5 * none,
+        "KL to the non-CoT targets: paper {paper} vs none {none}"
+    );
+    Ok(())
+}
+
 /// Paper alignment on the tiny model records the alignment terms, lowers the loss, and its
-/// checkpoint drives the policy agent. (That the alignment term pulls the CoT branches to the
-/// non-CoT targets is shown on a toy model in `train::algorithm`; on this tiny model the non-CoT
-/// targets sharpen faster than the CoT branches follow within 12 iterations.)
+/// checkpoint drives the policy agent.
 #[test]
 fn paper_alignment_trains_and_its_checkpoint_drives_the_policy() -> Result<()> {
     let tmp = tempfile::tempdir()?;
@@ -269,5 +324,57 @@ fn paper_alignment_trains_and_its_checkpoint_drives_the_policy() -> Result<()> {
     let notes = agent.episode_notes();
     assert_eq!(notes["model_calls"], 1, "{notes:?}");
     assert_eq!(notes["mode"], "non_cot");
+    Ok(())
+}
+
+/// `lora_vision` puts trainable adapters on the vision tower: training encodes the frames in the
+/// graph, the adapters move off their zero init, and the checkpoint carries them to the policy.
+#[test]
+fn vision_adapters_train_and_reach_the_policy() -> Result<()> {
+    let tmp = tempfile::tempdir()?;
+    let store = tmp.path().join("samples");
+    synthetic_store(&store, 4)?;
+    let mut cfg = config(&store, &tmp.path().join("run"), 2, Alignment::Paper);
+    cfg.train.batch_size = 4;
+    cfg.train.checkpoint_every = 0;
+    cfg.model.lora_vision = true;
+    let report = train(&cfg, RunOptions::default())?;
+    let dir = report.model_dir.expect("final checkpoint");
+    let tensors = candle_core::safetensors::load(
+        dir.join("adapter_model.safetensors"),
+        &candle_core::Device::Cpu,
+    )?;
+    let vision_b: Vec<_> = tensors
+        .iter()
+        .filter(|(k, _)| k.contains("visual.") && k.contains("lora_B"))
+        .collect();
+    assert!(
+        !vision_b.is_empty(),
+        "no vision adapters in {:?}",
+        tensors.keys()
+    );
+    let moved = vision_b
+        .iter()
+        .filter(|(_, t)| {
+            t.abs()
+                .and_then(|a| a.max_all())
+                .and_then(|m| m.to_scalar::<f32>())
+                .is_ok_and(|m| m > 0.0)
+        })
+        .count();
+    assert!(moved > 0, "no vision adapter received an update");
+
+    let mut agent = umcot::policy::PolicyAgent::load(&dir, Default::default())?;
+    let history = vec![frame(Action::MoveForward, 9); 3];
+    let views = lhvln::Views {
+        left: frame(Action::TurnLeft, 1),
+        front: frame(Action::TurnLeft, 2),
+        right: frame(Action::TurnLeft, 3),
+    };
+    for cache in [true, false] {
+        agent.options_mut().cache_frames = cache;
+        let (secs, actions) = agent.time_call("Go to the sofa", &history, &views)?;
+        assert!(secs > 0.0 && actions.len() <= 5, "{secs} {actions:?}");
+    }
     Ok(())
 }

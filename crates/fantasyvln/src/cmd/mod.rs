@@ -4,6 +4,7 @@
 pub mod eval;
 pub mod metrics;
 pub mod model;
+pub mod policy;
 pub mod prepare;
 pub mod quickstart;
 pub mod sim;

@@ -12,7 +12,8 @@
 //!
 //! `mean` is the official release's objective: one step on the average of the four modes'
 //! answer-token CE. `none` keeps the two steps of the paper but trains the CoT branches on their
-//! ground-truth actions (hard CE) instead of the non-CoT soft targets.
+//! ground-truth actions (hard CE) instead of the non-CoT soft targets; the soft CE to the non-CoT
+//! targets is still measured (one more forward without gradient), so the two can be compared.
 
 use anyhow::{Context, Result};
 use candle_core::Tensor;
@@ -75,7 +76,8 @@ pub struct ModeStats {
     pub token_acc: f64,
     /// Action-token accuracy.
     pub action_acc: f64,
-    /// Soft CE of the branch's actions against the non-CoT targets (paper mode, CoT branches).
+    /// Soft CE of the branch's actions against the non-CoT targets (CoT branches; optimised with
+    /// `paper`, only measured with `none`).
     pub align: Option<f64>,
     /// The same as a divergence: soft CE minus the targets' entropy, `KL(P || Q)` (0 when the
     /// branch's action distributions equal the non-CoT ones).
@@ -90,7 +92,7 @@ pub struct IterationStats {
     pub modes: std::collections::BTreeMap<String, ModeStats>,
     /// The total objective (sum of the phases' losses).
     pub loss: f64,
-    /// Mean alignment term over CoT branches (paper mode).
+    /// Mean alignment term over CoT branches (optimised with `paper`, measured with `none`).
     pub align: Option<f64>,
     /// Mean `KL(P || Q)` of the CoT branches' action distributions to the non-CoT targets.
     pub align_kl: Option<f64>,
@@ -220,8 +222,9 @@ pub fn train_iteration<M: BranchModel>(
     let mut kl_sum = 0.0;
     let mut align_n = 0usize;
     for batches in micro {
-        let soft = match (s.alignment, batches.iter().find(|b| b.mode == Mode::NonCot)) {
-            (Alignment::Paper, Some(nb)) if !nb.targets.action_positions.is_empty() => {
+        // The non-CoT soft targets: trained towards with `paper`, only measured with `none`.
+        let soft = match batches.iter().find(|b| b.mode == Mode::NonCot) {
+            Some(nb) if !nb.targets.action_positions.is_empty() => {
                 let logits = model.logits(nb.mode, &nb.input, false)?.detach();
                 Some(action_log_probs(&logits, &nb.targets.action_positions, action_ids)?.exp()?)
             }
@@ -255,9 +258,8 @@ pub fn train_iteration<M: BranchModel>(
             let logits = model.logits(b.mode, &b.input, true)?;
             let t = &b.targets;
             let aacc = action_accuracy(&logits, t, action_ids)?;
-            let (loss, acc, align) = match &soft {
+            let align = match &soft {
                 Some(p) => {
-                    let reason = masked_ce(&logits, &t.targets, &t.reasoning_mask)?;
                     anyhow::ensure!(
                         t.action_positions.len() == p.dim(0)?,
                         "mode {} has {} action positions, non_cot {}",
@@ -266,15 +268,22 @@ pub fn train_iteration<M: BranchModel>(
                         p.dim(0)?
                     );
                     let logq = action_log_probs(&logits, &t.action_positions, action_ids)?;
-                    let align = soft_ce(&logq, p)?;
+                    Some(soft_ce(&logq, p)?)
+                }
+                None => None,
+            };
+            let (loss, acc, align) = match (s.alignment, align) {
+                (Alignment::Paper, Some(align)) => {
+                    let reason = masked_ce(&logits, &t.targets, &t.reasoning_mask)?;
                     let a = align.to_scalar::<f32>()? as f64;
                     let acc = reason.accuracy();
                     ((reason.loss + align)?, acc, Some(a))
                 }
-                None => {
+                (_, align) => {
                     let ce = masked_ce(&logits, &t.targets, &t.answer_mask)?;
                     let acc = ce.accuracy();
-                    (ce.loss, acc, None)
+                    let a = align.map(|x| x.to_scalar::<f32>()).transpose()?;
+                    (ce.loss, acc, a.map(f64::from))
                 }
             };
             if let Some(a) = align {

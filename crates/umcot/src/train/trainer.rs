@@ -325,9 +325,14 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
     }
     truncate_metrics(&metrics_path, state.step)?;
 
-    // Frame embeddings once (frozen tower), then every sample rendered in every mode.
-    let embeds = embed_store(&mut nav, &store, &usable, progress)?;
-    let rendered = render_all(&nav, &store, &usable, &modes, &embeds)?;
+    // Frame embeddings once (frozen tower) or, with trainable vision adapters, the frames'
+    // patches (encoded in every step's graph); then every sample rendered in every mode.
+    let frames = if nav.spec.lora_vision {
+        Frames::Pixels(patch_store(&nav, &store, &usable, progress)?)
+    } else {
+        Frames::Embeds(embed_store(&mut nav, &store, &usable, progress)?)
+    };
+    let rendered = render_all(&nav, &store, &usable, &modes, frames.map())?;
 
     let action_ids = Tensor::new(&nav.action_ids(), &device)?;
     let sched = CosineSchedule::with_ratio(s.steps, s.warmup_ratio);
@@ -360,7 +365,7 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
             let mut batches = Vec::with_capacity(modes.len());
             for (mi, &mode) in modes.iter().enumerate() {
                 let seqs: Vec<&Rendered> = chunk.iter().map(|&k| &rendered[k][mi]).collect();
-                batches.push(mode_batch(&nav, mode, &seqs, &embeds, &device)?);
+                batches.push(mode_batch(&nav, mode, &seqs, &frames, &device)?);
             }
             micro.push(batches);
         }
@@ -498,13 +503,25 @@ fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
     write_atomic(path, out.as_bytes())
 }
 
-fn embed_store(
-    nav: &mut NavModel,
-    store: &SampleStore,
-    usable: &[usize],
-    progress: bool,
-) -> Result<HashMap<String, (Tensor, Grid)>> {
-    let mut refs: Vec<&crate::store::ImageRef> = Vec::new();
+/// What the batches feed the model per frame hash, with the frame's grid.
+enum Frames {
+    /// Merged embeddings of the frozen tower.
+    Embeds(HashMap<String, (Tensor, Grid)>),
+    /// Preprocessed patches for a trainable tower.
+    Pixels(HashMap<String, (Tensor, Grid)>),
+}
+
+impl Frames {
+    fn map(&self) -> &HashMap<String, (Tensor, Grid)> {
+        match self {
+            Frames::Embeds(m) | Frames::Pixels(m) => m,
+        }
+    }
+}
+
+/// Every usable sample's unique frames, deduplicated by hash, in first-use order.
+fn unique_frames<'a>(store: &'a SampleStore, usable: &[usize]) -> Vec<&'a crate::store::ImageRef> {
+    let mut refs = Vec::new();
     let mut seen = std::collections::HashSet::new();
     for &i in usable {
         for r in store.samples()[i].images() {
@@ -513,6 +530,50 @@ fn embed_store(
             }
         }
     }
+    refs
+}
+
+/// The preprocessed patches of every frame (`[n_patches, patch_dim]`, f32), for a trainable
+/// vision tower. Kept as f16 would halve the memory; the tiny preset's 56-px views cost 75 kB.
+fn patch_store(
+    nav: &NavModel,
+    store: &SampleStore,
+    usable: &[usize],
+    progress: bool,
+) -> Result<HashMap<String, (Tensor, Grid)>> {
+    let refs = unique_frames(store, usable);
+    let bar = progress_bar(
+        progress,
+        refs.len(),
+        "patches",
+        "{prefix} [{bar:30}] {pos}/{len} frames {per_sec}",
+    );
+    let mut out = HashMap::with_capacity(refs.len());
+    for chunk in refs.chunks(256) {
+        let imgs: Vec<image::RgbImage> = chunk
+            .iter()
+            .map(|r| store.load_image(r))
+            .collect::<Result<_>>()?;
+        let (pixels, grids) = nav.processor.preprocess_batch(&imgs, nav.model.device())?;
+        let mut off = 0;
+        for (r, g) in chunk.iter().zip(grids) {
+            let n = g[0] * g[1] * g[2];
+            out.insert(r.hash.clone(), (pixels.narrow(0, off, n)?, g));
+            off += n;
+        }
+        bar.inc(chunk.len() as u64);
+    }
+    bar.finish_and_clear();
+    Ok(out)
+}
+
+fn embed_store(
+    nav: &mut NavModel,
+    store: &SampleStore,
+    usable: &[usize],
+    progress: bool,
+) -> Result<HashMap<String, (Tensor, Grid)>> {
+    let refs = unique_frames(store, usable);
     let bar = progress_bar(
         progress,
         refs.len(),
@@ -605,9 +666,10 @@ fn mode_batch(
     nav: &NavModel,
     mode: Mode,
     seqs: &[&Rendered],
-    embeds: &HashMap<String, (Tensor, Grid)>,
+    frames: &Frames,
     device: &Device,
 ) -> Result<ModeBatch<SeqBatch>> {
+    let embeds = frames.map();
     let mut grids: Vec<Vec<Grid>> = Vec::with_capacity(seqs.len());
     let mut img: Vec<Option<Tensor>> = Vec::with_capacity(seqs.len());
     for r in seqs {
@@ -626,7 +688,8 @@ fn mode_batch(
         .map(|((r, g), e)| SeqInput {
             ids: &r.ids,
             grids: g,
-            image_embeds: e.as_ref(),
+            image_embeds: e.as_ref().filter(|_| matches!(frames, Frames::Embeds(_))),
+            pixels: e.as_ref().filter(|_| matches!(frames, Frames::Pixels(_))),
             rows: &r.rows,
         })
         .collect();
