@@ -38,6 +38,8 @@ enum Command {
     Quickstart(cmd::quickstart::Args),
     /// Train the policy: UM-CoT modes with cross-mode alignment (Algorithm 1), resumable.
     Train(cmd::train::Args),
+    /// Table 3 on the embedded benchmark: non-CoT only vs four modes, aligned vs not.
+    Ablation(cmd::ablation::Args),
     /// Qwen2.5-VL: check parity against a fixture, benchmark.
     Model {
         #[command(subcommand)]
@@ -62,6 +64,7 @@ fn main() {
     let result = match cli.command {
         Command::Sim { cmd } => cmd::sim::run(cmd),
         Command::Eval(args) => cmd::eval::run(args),
+        Command::Ablation(args) => cmd::ablation::run(args),
         Command::Policy { cmd } => cmd::policy::run(cmd),
         Command::Metrics(args) => cmd::metrics::run(args),
         Command::Var { cmd } => cmd::var::run(cmd),

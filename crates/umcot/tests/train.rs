@@ -291,6 +291,12 @@ fn paper_alignment_trains_and_its_checkpoint_drives_the_policy() -> Result<()> {
         report.final_loss
     );
 
+    // The curves were drawn at the final checkpoint.
+    for name in ["loss.png", "action_accuracy.png", "alignment.png"] {
+        let png = image::open(tmp.path().join("run/plots").join(name))?;
+        assert_eq!((png.width(), png.height()), (800, 480), "{name}");
+    }
+
     // The final checkpoint drives the policy agent, prompted as in training.
     let dir = report.model_dir.expect("final checkpoint");
     let mut agent = umcot::policy::PolicyAgent::load(&dir, Default::default())?;
@@ -376,5 +382,38 @@ fn vision_adapters_train_and_reach_the_policy() -> Result<()> {
         let (secs, actions) = agent.time_call("Go to the sofa", &history, &views)?;
         assert!(secs > 0.0 && actions.len() <= 5, "{secs} {actions:?}");
     }
+    Ok(())
+}
+
+/// bf16 weights train (losses and softmaxes in f32) and the checkpoint drives the policy; an
+/// unknown device is refused by name.
+#[test]
+fn bf16_trains_and_unknown_devices_are_refused() -> Result<()> {
+    let tmp = tempfile::tempdir()?;
+    let store = tmp.path().join("samples");
+    synthetic_store(&store, 4)?;
+    let mut cfg = config(&store, &tmp.path().join("run"), 3, Alignment::Paper);
+    cfg.model.dtype = "bf16".into();
+    let r = train(&cfg, RunOptions::default())?;
+    assert!(
+        r.final_loss < r.initial_loss,
+        "{} -> {}",
+        r.initial_loss,
+        r.final_loss
+    );
+    let dir = r.model_dir.expect("final checkpoint");
+    let mut agent = umcot::policy::PolicyAgent::load(&dir, Default::default())?;
+    let views = lhvln::Views {
+        left: frame(Action::TurnLeft, 1),
+        front: frame(Action::TurnLeft, 2),
+        right: frame(Action::TurnLeft, 3),
+    };
+    let (_, actions) = agent.time_call("Go to the sofa", &[], &views)?;
+    assert!(actions.len() <= 5);
+
+    cfg.train.device = "gpu".into();
+    cfg.train.out = tmp.path().join("other");
+    let err = format!("{:#}", train(&cfg, RunOptions::default()).unwrap_err());
+    assert!(err.contains("\"gpu\""), "{err}");
     Ok(())
 }

@@ -1,6 +1,7 @@
 //! One module per subcommand. Each exposes its clap arguments and `run`, which returns the
 //! process exit code (0 success; checks return 1 on FAIL) or an error.
 
+pub mod ablation;
 pub mod eval;
 pub mod metrics;
 pub mod model;

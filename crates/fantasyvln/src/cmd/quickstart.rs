@@ -53,7 +53,8 @@ pub struct Args {
     alignment: String,
 }
 
-fn alignment(name: &str) -> anyhow::Result<Alignment> {
+/// Parses an alignment name (`paper`, `mean`, `none`).
+pub fn alignment(name: &str) -> anyhow::Result<Alignment> {
     Ok(match name {
         "paper" => Alignment::Paper,
         "mean" => Alignment::Mean,
@@ -72,50 +73,10 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         }
     };
 
-    // 1. Dataset.
-    if !data.join("fantasyvln_sim.json").exists() {
-        say(format!(
-            "generating {} small houses x {} tasks into {}",
-            args.scenes,
-            args.tasks_per_scene,
-            data.display()
-        ));
-        let opts = housesim::dataset::GenOptions {
-            scenes: args.scenes,
-            tasks_per_scene: args.tasks_per_scene,
-            seed: args.seed,
-            size: 112,
-            preset: housesim::Preset::Small,
-        };
-        let tmp = args.out.join(".data.tmp");
-        let _ = std::fs::remove_dir_all(&tmp);
-        housesim::dataset::generate(&tmp, &opts, &|_| {})?;
-        std::fs::rename(&tmp, &data)
-            .with_context(|| format!("moving the dataset into {}", data.display()))?;
-    }
-
-    // 2. Samples.
+    // 1-2. Dataset and samples.
+    ensure_dataset(&data, args.scenes, args.tasks_per_scene, args.seed, &say)?;
     let samples = args.out.join("samples");
-    let done = umcot::SampleStore::open(&samples)
-        .map(|s| s.manifest().complete)
-        .unwrap_or(false);
-    if !done {
-        say(format!(
-            "preparing UM-CoT samples into {}",
-            samples.display()
-        ));
-        let mut opts = umcot::prepare::PrepareOptions::new(&data, Split::Train, &samples);
-        opts.image_size = 112;
-        opts.seed = args.seed;
-        opts.progress = !args.json;
-        let annotator = umcot::annotate::template::TemplateAnnotator { seed: args.seed };
-        let encoder = umcot::vcot::VqVaeEncoder::load(&args.vqvae, &candle_core::Device::Cpu)?;
-        let rep = umcot::prepare::run(&opts, Some(&annotator), &encoder)?;
-        say(format!(
-            "{} samples from {} trajectories",
-            rep.samples, rep.trajectories
-        ));
-    }
+    ensure_samples(&data, &samples, args.seed, &args.vqvae, !args.json, &say)?;
 
     // 3. Training.
     let cfg = quickstart_config(
@@ -171,25 +132,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
-        println!(
-            "{:<11} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7} {:>9}",
-            "agent", "SR", "ISR", "CSR", "CGT", "TAR", "OSR", "SPL", "NE(m)", "APS"
-        );
-        for (name, m, aps) in &table {
-            println!(
-                "{:<11} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>7.2} {:>9.1}",
-                name,
-                100.0 * m.sr,
-                100.0 * m.isr,
-                100.0 * m.csr,
-                100.0 * m.cgt,
-                100.0 * m.tar,
-                100.0 * m.osr,
-                100.0 * m.spl,
-                m.ne,
-                aps
-            );
-        }
+        print!("{}", metric_table(&table));
         println!(
             "train: {} iterations, loss {:.3} -> {:.3}; everything is under {} ({:.0} s)",
             report.steps,
@@ -200,6 +143,97 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         );
     }
     Ok(0)
+}
+
+/// Generates the small-house dataset (views of 112 px) into `data` unless it is there; the
+/// dataset appears whole or not at all (written beside it, then renamed).
+pub fn ensure_dataset(
+    data: &Path,
+    scenes: usize,
+    tasks_per_scene: usize,
+    seed: u64,
+    say: &dyn Fn(String),
+) -> anyhow::Result<()> {
+    if data.join("fantasyvln_sim.json").exists() {
+        return Ok(());
+    }
+    say(format!(
+        "generating {scenes} small houses x {tasks_per_scene} tasks into {}",
+        data.display()
+    ));
+    let opts = housesim::dataset::GenOptions {
+        scenes,
+        tasks_per_scene,
+        seed,
+        size: 112,
+        preset: housesim::Preset::Small,
+    };
+    let parent = data.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    let tmp = parent.join(".data.tmp");
+    let _ = std::fs::remove_dir_all(&tmp);
+    housesim::dataset::generate(&tmp, &opts, &|_| {})?;
+    std::fs::rename(&tmp, data)
+        .with_context(|| format!("moving the dataset into {}", data.display()))?;
+    Ok(())
+}
+
+/// Prepares the train split's UM-CoT samples (template annotator, the VAR tokenizer `vqvae`,
+/// 112-px images) into `samples` unless a complete store is there; an interrupted run resumes.
+pub fn ensure_samples(
+    data: &Path,
+    samples: &Path,
+    seed: u64,
+    vqvae: &Path,
+    progress: bool,
+    say: &dyn Fn(String),
+) -> anyhow::Result<()> {
+    let done = umcot::SampleStore::open(samples)
+        .map(|s| s.manifest().complete)
+        .unwrap_or(false);
+    if done {
+        return Ok(());
+    }
+    say(format!(
+        "preparing UM-CoT samples into {}",
+        samples.display()
+    ));
+    let mut opts = umcot::prepare::PrepareOptions::new(data, Split::Train, samples);
+    opts.image_size = 112;
+    opts.seed = seed;
+    opts.progress = progress;
+    let annotator = umcot::annotate::template::TemplateAnnotator { seed };
+    let encoder = umcot::vcot::VqVaeEncoder::load(vqvae, &candle_core::Device::Cpu)?;
+    let rep = umcot::prepare::run(&opts, Some(&annotator), &encoder)?;
+    say(format!(
+        "{} samples from {} trajectories",
+        rep.samples, rep.trajectories
+    ));
+    Ok(())
+}
+
+/// The metric table of the agents (percentages, NE in metres, APS), one line per agent.
+pub fn metric_table<S: AsRef<str>>(rows: &[(S, lhvln::BucketMetrics, f64)]) -> String {
+    let mut out = format!(
+        "{:<18} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7} {:>9}\n",
+        "agent", "SR", "ISR", "CSR", "CGT", "TAR", "OSR", "SPL", "NE(m)", "APS"
+    );
+    for (name, m, aps) in rows {
+        out.push_str(&format!(
+            "{:<18} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>7.2} {:>9.1}\n",
+            name.as_ref(),
+            100.0 * m.sr,
+            100.0 * m.isr,
+            100.0 * m.csr,
+            100.0 * m.cgt,
+            100.0 * m.tar,
+            100.0 * m.osr,
+            100.0 * m.spl,
+            m.ne,
+            aps
+        ));
+    }
+    out
 }
 
 /// The quickstart's training config: the `tiny` preset on 56-pixel views, all four modes.
@@ -234,12 +268,13 @@ pub fn quickstart_config(
             seed: 0,
             checkpoint_every: 50,
             keep_checkpoints: 2,
+            device: "cpu".into(),
         },
     }
 }
 
 /// Evaluates one agent on `episodes`; returns the `result` bucket and the APS.
-fn eval_agent(
+pub fn eval_agent(
     data: &Path,
     episodes: &[Episode],
     name: &str,

@@ -51,7 +51,8 @@ pub fn masked_ce(logits: &Tensor, targets: &Tensor, mask: &Tensor) -> Result<Mas
         "mask shape {:?} != [{b}, {t}]",
         mask.dims()
     );
-    let flat = logits.reshape((b * t, v))?;
+    // The softmax and the sums run in f32 whatever the model's dtype (bf16 training).
+    let flat = logits.reshape((b * t, v))?.to_dtype(DType::F32)?;
     let tgt = targets.reshape(b * t)?.to_dtype(DType::U32)?;
     let m = mask.reshape(b * t)?.to_dtype(flat.dtype())?;
     let logp = log_softmax(&flat)?;
@@ -89,7 +90,7 @@ pub fn action_log_probs(
     let flat_idx: Vec<u32> = positions.iter().map(|&(b, p)| (b * t + p) as u32).collect();
     let idx = Tensor::new(flat_idx.as_slice(), logits.device())?;
     let rows = logits.reshape(((), v))?.index_select(&idx, 0)?;
-    let rows = rows.index_select(action_ids, 1)?;
+    let rows = rows.index_select(action_ids, 1)?.to_dtype(DType::F32)?;
     log_softmax(&rows)
 }
 

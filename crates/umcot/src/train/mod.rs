@@ -5,10 +5,12 @@ pub mod algorithm;
 pub mod checkpoint;
 pub mod loss;
 pub mod optim;
+pub mod plots;
 pub mod trainer;
 
 pub use algorithm::{
     train_iteration, Alignment, BranchModel, BranchTargets, IterationStats, ModeBatch, StepSettings,
 };
 pub use optim::{AdamW, AdamWConfig, CosineSchedule, Grads};
+pub use plots::write_plots;
 pub use trainer::{train, DataConfig, RunOptions, TrainConfig, TrainReport, TrainSettings};

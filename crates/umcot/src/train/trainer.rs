@@ -6,7 +6,8 @@
 //! the store's frames are computed once (the tower is frozen). Checkpoints (adapter in the PEFT
 //! layout + new token rows, optimizer moments, step, data cursor) are written atomically every
 //! `checkpoint_every` steps; `resume` continues from the newest so that the losses after resuming
-//! equal those of an uninterrupted run. One JSON line of metrics per step goes to `metrics.jsonl`.
+//! equal those of an uninterrupted run. One JSON line of metrics per step goes to `metrics.jsonl`;
+//! its curves are drawn to `plots/*.png` at every checkpoint.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
@@ -91,6 +92,29 @@ pub struct TrainSettings {
     pub checkpoint_every: usize,
     /// Checkpoints kept (0 keeps all).
     pub keep_checkpoints: usize,
+    /// `cpu`, or `cuda` / `cuda:N` (a build with `--features cuda`; pair it with
+    /// `model.dtype = "bf16"`).
+    pub device: String,
+}
+
+/// The device a `train.device` value names.
+fn device(name: &str) -> Result<Device> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        _ => {
+            let ordinal = match name.strip_prefix("cuda") {
+                Some("") => 0,
+                Some(n) => n
+                    .strip_prefix(':')
+                    .and_then(|n| n.parse().ok())
+                    .with_context(|| format!("train.device {name:?}: expected cuda:N"))?,
+                None => bail!("train.device {name:?} is not one of cpu, cuda, cuda:N"),
+            };
+            Device::new_cuda(ordinal).with_context(|| {
+                format!("train.device {name:?} (needs a build with `--features cuda` and a GPU)")
+            })
+        }
+    }
 }
 
 impl Default for TrainSettings {
@@ -108,6 +132,7 @@ impl Default for TrainSettings {
             seed: 0,
             checkpoint_every: 100,
             keep_checkpoints: 2,
+            device: "cpu".into(),
         }
     }
 }
@@ -248,7 +273,7 @@ pub struct RunOptions {
 pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
     let (resume, progress) = (run.resume, run.progress);
     cfg.validate()?;
-    let device = Device::Cpu;
+    let device = device(&cfg.train.device)?;
     let modes = cfg.modes()?;
     let s = &cfg.train;
     let store = SampleStore::open(&cfg.data.samples)?;
@@ -400,6 +425,10 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
         {
             metrics.sync_all()?;
             save_checkpoint(&ckpts, &mut nav, &opt, &state, s.keep_checkpoints)?;
+            // A chart that fails to draw must not stop a run: say so and go on.
+            if let Err(e) = super::plots::write_plots(&metrics_path, &s.out.join("plots")) {
+                tracing::warn!("plotting {}: {e:#}", metrics_path.display());
+            }
         }
     }
     bar.finish_and_clear();

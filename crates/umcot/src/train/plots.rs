@@ -1,0 +1,105 @@
+//! PNG curves of a run's `metrics.jsonl`: loss (total and per mode), action accuracy per mode,
+//! and the CoT branches' divergence from the non-CoT targets, smoothed over a short window.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use plot::{save_png, smooth, Chart, Series};
+
+use super::trainer::StepRecord;
+
+/// Width and height of the written charts.
+const SIZE: (u32, u32) = (800, 480);
+
+/// Reads every record of a metrics file; a line that does not parse is an error naming it.
+pub fn read_metrics(path: &Path) -> Result<Vec<StepRecord>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            serde_json::from_str(l).with_context(|| format!("{} line {}", path.display(), i + 1))
+        })
+        .collect()
+}
+
+/// The smoothing window for `n` steps: about 2% of the run, at least 1.
+fn window(n: usize) -> usize {
+    (n / 50).max(1)
+}
+
+/// Per-mode series of one field, smoothed.
+fn per_mode(
+    recs: &[StepRecord],
+    field: impl Fn(&super::algorithm::ModeStats) -> Option<f64>,
+) -> Vec<Series> {
+    let mut by_mode: BTreeMap<&str, Vec<(f64, f64)>> = BTreeMap::new();
+    for r in recs {
+        for (m, s) in &r.modes {
+            if let Some(v) = field(s) {
+                by_mode.entry(m).or_default().push((r.step as f64, v));
+            }
+        }
+    }
+    let w = window(recs.len());
+    by_mode
+        .into_iter()
+        .map(|(m, pts)| Series::new(m, smooth(&pts, w)))
+        .collect()
+}
+
+/// Writes `loss.png`, `action_accuracy.png` and, when the run measured it, `alignment.png`
+/// into `dir`; returns the files written.
+pub fn write_plots(metrics: &Path, dir: &Path) -> Result<Vec<PathBuf>> {
+    let recs = read_metrics(metrics)?;
+    if recs.is_empty() {
+        return Ok(vec![]);
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let w = window(recs.len());
+    let mut written = Vec::new();
+
+    let total: Vec<(f64, f64)> = recs.iter().map(|r| (r.step as f64, r.loss)).collect();
+    let mut loss = Chart::new(
+        format!("training loss (moving average of {w})"),
+        "iteration",
+        "loss",
+    )
+    .with_series(Series::new("total", smooth(&total, w)));
+    for s in per_mode(&recs, |s| Some(s.loss)) {
+        loss = loss.with_series(s);
+    }
+    loss.log_y = true;
+    written.push(save(&loss, &dir.join("loss.png"))?);
+
+    let mut acc = Chart::new(
+        format!("action-token accuracy (moving average of {w})"),
+        "iteration",
+        "accuracy",
+    );
+    for s in per_mode(&recs, |s| Some(s.action_acc)) {
+        acc = acc.with_series(s);
+    }
+    written.push(save(&acc, &dir.join("action_accuracy.png"))?);
+
+    let kl = per_mode(&recs, |s| s.align_kl);
+    if !kl.is_empty() {
+        let mut chart = Chart::new(
+            format!("KL(non-CoT targets || CoT branch) on actions (moving average of {w})"),
+            "iteration",
+            "KL (nats)",
+        );
+        for s in kl {
+            chart = chart.with_series(s);
+        }
+        written.push(save(&chart, &dir.join("alignment.png"))?);
+    }
+    Ok(written)
+}
+
+fn save(chart: &Chart, path: &Path) -> Result<PathBuf> {
+    save_png(chart, SIZE.0, SIZE.1, path)?;
+    Ok(path.to_path_buf())
+}
