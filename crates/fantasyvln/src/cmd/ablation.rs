@@ -184,18 +184,19 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         "| variant | modes / coupling | final loss | non-CoT action acc (last 10) | KL to non-CoT targets (last 10) | train s |\n|---|---|---|---|---|---|\n",
     );
     for r in &rows {
-        let f = |k: &str| {
-            r[k].as_f64()
-                .map(|x| format!("{x:.3}"))
-                .unwrap_or("–".into())
+        let show = |k: &str, sci: bool| match r[k].as_f64() {
+            Some(x) if sci => format!("{x:.2e}"),
+            Some(x) => format!("{x:.3}"),
+            None => "–".into(),
         };
+        let f = |k: &str| show(k, false);
         md.push_str(&format!(
             "| {} | {} | {} | {} | {} | {:.0} |\n",
             r["variant"].as_str().unwrap_or(""),
             r["description"].as_str().unwrap_or(""),
             f("final_loss"),
             f("non_cot_action_acc_last10"),
-            f("align_kl_last10"),
+            show("align_kl_last10", true),
             r["train_seconds"].as_f64().unwrap_or(f64::NAN)
         ));
     }

@@ -82,29 +82,29 @@ pub fn run(cmd: Cmd) -> anyhow::Result<i32> {
     }
     for &mode in &modes {
         for &h in &a.history {
-            let mut ms = [0.0f64; 2];
-            for (k, cache) in [true, false].into_iter().enumerate() {
-                *agent.options_mut() = PolicyOptions {
-                    mode,
-                    cache_frames: cache,
-                    ..PolicyOptions::default()
+            // Cached and uncached calls alternate on the same views, so drift in the machine's
+            // speed hits both alike; one untimed round first warms allocator and thread pool.
+            let mut times = [Vec::with_capacity(a.repeats), Vec::with_capacity(a.repeats)];
+            for r in 0..=a.repeats {
+                let views = lhvln::Views {
+                    left: noise_frame(&mut rng, a.size),
+                    front: noise_frame(&mut rng, a.size),
+                    right: noise_frame(&mut rng, a.size),
                 };
-                let mut times = Vec::with_capacity(a.repeats);
-                // One untimed call first (allocator and thread-pool warm-up).
-                for r in 0..=a.repeats {
-                    // New current views every call, as at every step of an episode.
-                    let views = lhvln::Views {
-                        left: noise_frame(&mut rng, a.size),
-                        front: noise_frame(&mut rng, a.size),
-                        right: noise_frame(&mut rng, a.size),
+                for (k, cache) in [true, false].into_iter().enumerate() {
+                    *agent.options_mut() = PolicyOptions {
+                        mode,
+                        cache_frames: cache,
+                        ..PolicyOptions::default()
                     };
                     let (s, _) = agent.time_call(instruction, &history[..h], &views)?;
                     if r > 0 {
-                        times.push(s);
+                        times[k].push(s);
                     }
                 }
-                ms[k] = 1e3 * median(times);
             }
+            let [cached, uncached] = times;
+            let ms = [1e3 * median(cached), 1e3 * median(uncached)];
             if !a.json {
                 println!(
                     "{:<8} {:>7} {:>12.2} {:>12.2} {:>7.2}x",

@@ -215,12 +215,12 @@ pub fn ensure_samples(
 /// The metric table of the agents (percentages, NE in metres, APS), one line per agent.
 pub fn metric_table<S: AsRef<str>>(rows: &[(S, lhvln::BucketMetrics, f64)]) -> String {
     let mut out = format!(
-        "{:<18} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7} {:>9}\n",
+        "{:<24} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7} {:>9}\n",
         "agent", "SR", "ISR", "CSR", "CGT", "TAR", "OSR", "SPL", "NE(m)", "APS"
     );
     for (name, m, aps) in rows {
         out.push_str(&format!(
-            "{:<18} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>7.2} {:>9.1}\n",
+            "{:<24} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>7.2} {:>9.1}\n",
             name.as_ref(),
             100.0 * m.sr,
             100.0 * m.isr,
