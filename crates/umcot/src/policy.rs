@@ -112,6 +112,17 @@ impl PolicyAgent {
         history: &[RgbImage],
         views: &lhvln::Views,
     ) -> Result<(f64, Vec<Action>)> {
+        self.time_call_with_stops(instruction, history, views, 0)
+    }
+
+    /// [`PolicyAgent::time_call`] with `stops` earlier stops in the prompt.
+    pub fn time_call_with_stops(
+        &mut self,
+        instruction: &str,
+        history: &[RgbImage],
+        views: &lhvln::Views,
+        stops: usize,
+    ) -> Result<(f64, Vec<Action>)> {
         self.instruction = instruction.to_string();
         self.history = history.iter().cloned().collect();
         self.nav.clear_cache();
@@ -120,7 +131,7 @@ impl PolicyAgent {
             self.nav.embed_frames(&frames)?;
         }
         let t0 = Instant::now();
-        let actions = self.decide(views, 0)?;
+        let actions = self.decide(views, stops)?;
         Ok((t0.elapsed().as_secs_f64(), actions))
     }
 

@@ -417,3 +417,74 @@ fn bf16_trains_and_unknown_devices_are_refused() -> Result<()> {
     assert!(err.contains("\"gpu\""), "{err}");
     Ok(())
 }
+
+/// The policy agent prompts the network exactly as training does: on every sample of a store,
+/// its first decoded action equals the argmax over the action tokens of the training forward
+/// (teacher-forced chat encoding of prompt + answer) at the first action position.
+#[test]
+fn the_policy_decides_as_the_training_forward_predicts() -> Result<()> {
+    use umcot::navmodel::{build_batch, NavModel, SeqInput};
+    let tmp = tempfile::tempdir()?;
+    synthetic_store(tmp.path(), 8)?;
+    let store = umcot::SampleStore::open(tmp.path())?;
+    // A briefly trained network, so that its predictions depend on the views.
+    let mut cfg = config(tmp.path(), &tmp.path().join("run"), 120, Alignment::Mean);
+    cfg.data.modes = vec!["non_cot".into()];
+    cfg.train.batch_size = 8;
+    cfg.train.checkpoint_every = 0;
+    let dir = train(&cfg, RunOptions::default())?
+        .model_dir
+        .expect("checkpoint");
+    let mut nav = NavModel::load(&dir, &candle_core::Device::Cpu)?;
+    let actions = nav.action_ids();
+    let mut expected = Vec::new();
+    for s in store.samples() {
+        let frames: Vec<RgbImage> = s
+            .images()
+            .map(|r| store.load_image(r))
+            .collect::<Result<_>>()?;
+        let refs: Vec<&RgbImage> = frames.iter().collect();
+        let (embeds, grids) = nav.embed_frames(&refs)?;
+        let mode = umcot::Mode::NonCot;
+        let enc = nav.encode(&s.prompt(mode), &grids, Some(&s.answer(mode)?))?;
+        // The logits at t predict token t + 1: the first answer token that is an action.
+        let t = (0..enc.input_ids.len() - 1)
+            .find(|&t| enc.answer_mask[t + 1] && actions.contains(&enc.input_ids[t + 1]))
+            .expect("an action token in the answer");
+        let batch = build_batch(
+            &nav,
+            &[SeqInput {
+                ids: &enc.input_ids,
+                grids: &grids,
+                image_embeds: Some(&embeds),
+                pixels: None,
+                rows: &[t],
+            }],
+        )?;
+        let logits = nav.gathered_logits(&batch, false)?.to_vec2::<f32>()?;
+        let best = (0..4)
+            .max_by(|&a, &b| {
+                logits[0][actions[a] as usize].total_cmp(&logits[0][actions[b] as usize])
+            })
+            .unwrap();
+        expected.push(Action::from_id(best).expect("an action"));
+    }
+    let mut agent = umcot::policy::PolicyAgent::new(nav, Default::default());
+    let mut distinct = std::collections::BTreeSet::new();
+    for (s, want) in store.samples().iter().zip(&expected) {
+        let load = |r: &ImageRef| store.load_image(r);
+        let history: Vec<RgbImage> = s.history.iter().map(load).collect::<Result<_>>()?;
+        let views = lhvln::Views {
+            left: load(&s.current[0])?,
+            front: load(&s.current[1])?,
+            right: load(&s.current[2])?,
+        };
+        let (_, got) =
+            agent.time_call_with_stops(&s.instruction, &history, &views, s.stop_count)?;
+        assert_eq!(got.first(), Some(want), "sample {}", s.slice_id);
+        distinct.insert(format!("{want:?}"));
+    }
+    // A constant prediction would make the comparison weak: the random net varies with input.
+    assert!(distinct.len() > 1, "{distinct:?}");
+    Ok(())
+}
