@@ -1,4 +1,6 @@
 //! Helpers shared by the CLI tests: run the built `fantasyvln` binary and check its exit status.
+// Each test binary compiles this module and uses only some of it.
+#![allow(dead_code)]
 
 use std::process::{Command, Output};
 

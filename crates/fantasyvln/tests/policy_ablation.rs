@@ -1,0 +1,45 @@
+//! Input errors of `fantasyvln policy bench` and `fantasyvln ablation` name the bad value and
+//! fail before any work starts (the commands themselves run in the README's measurements).
+
+mod common;
+
+#[test]
+fn policy_bench_names_bad_inputs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let missing = tmp.path().join("no-such-checkpoint");
+    let ck = missing.to_str().unwrap();
+    let err = common::run_err(&["policy", "bench", "--checkpoint", ck, "--history", "0,21"]);
+    assert!(err.contains("--history 21"), "{err}");
+    let err = common::run_err(&[
+        "policy",
+        "bench",
+        "--checkpoint",
+        ck,
+        "--modes",
+        "non_cot,cot",
+    ]);
+    assert!(err.contains("--modes") && err.contains("cot"), "{err}");
+    let err = common::run_err(&["policy", "bench", "--checkpoint", ck, "--repeats", "0"]);
+    assert!(err.contains("--repeats"), "{err}");
+    let err = common::run_err(&["policy", "bench", "--checkpoint", ck]);
+    assert!(err.contains("no-such-checkpoint"), "{err}");
+}
+
+#[test]
+fn ablation_refuses_an_unknown_variant_before_generating_data() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("abl");
+    let err = common::run_err(&[
+        "ablation",
+        "--out",
+        out.to_str().unwrap(),
+        "--only",
+        "paper,best",
+    ]);
+    assert!(err.contains("\"best\""), "{err}");
+    assert!(
+        !out.exists(),
+        "the ablation wrote {} before failing",
+        out.display()
+    );
+}
