@@ -105,18 +105,9 @@ impl PolicyAgent {
     /// observation, as a step of an episode would run it: with the frame cache on, the history
     /// frames are embedded beforehand (they were current views or history at earlier steps), so
     /// the call encodes only the three new views; with it off, the call encodes all of them.
-    /// Returns the seconds of the call and the actions it decided.
+    /// `stops` is the prompt's count of earlier stops. Returns the seconds of the call and the
+    /// actions it decided.
     pub fn time_call(
-        &mut self,
-        instruction: &str,
-        history: &[RgbImage],
-        views: &lhvln::Views,
-    ) -> Result<(f64, Vec<Action>)> {
-        self.time_call_with_stops(instruction, history, views, 0)
-    }
-
-    /// [`PolicyAgent::time_call`] with `stops` earlier stops in the prompt.
-    pub fn time_call_with_stops(
         &mut self,
         instruction: &str,
         history: &[RgbImage],

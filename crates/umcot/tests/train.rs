@@ -22,6 +22,15 @@ fn frame(action: Action, shade: u8) -> RgbImage {
     RgbImage::from_pixel(56, 56, c)
 }
 
+/// The three current views of a "turn left" observation.
+fn turn_left_views() -> lhvln::Views {
+    lhvln::Views {
+        left: frame(Action::TurnLeft, 1),
+        front: frame(Action::TurnLeft, 2),
+        right: frame(Action::TurnLeft, 3),
+    }
+}
+
 fn put(w: &mut StoreWriter, img: &RgbImage) -> Result<ImageRef> {
     let hash = umcot::prepare::image_hash(img);
     let mut png = std::io::Cursor::new(Vec::new());
@@ -314,11 +323,7 @@ fn paper_alignment_trains_and_its_checkpoint_drives_the_policy() -> Result<()> {
     };
     use lhvln::Agent;
     agent.reset(&episode)?;
-    let views = std::sync::Arc::new(lhvln::Views {
-        left: frame(Action::TurnLeft, 1),
-        front: frame(Action::TurnLeft, 2),
-        right: frame(Action::TurnLeft, 3),
-    });
+    let views = std::sync::Arc::new(turn_left_views());
     let obs = lhvln::Observation {
         views,
         pose: lhvln::Pose {
@@ -372,14 +377,10 @@ fn vision_adapters_train_and_reach_the_policy() -> Result<()> {
 
     let mut agent = umcot::policy::PolicyAgent::load(&dir, Default::default())?;
     let history = vec![frame(Action::MoveForward, 9); 3];
-    let views = lhvln::Views {
-        left: frame(Action::TurnLeft, 1),
-        front: frame(Action::TurnLeft, 2),
-        right: frame(Action::TurnLeft, 3),
-    };
+    let views = turn_left_views();
     for cache in [true, false] {
         agent.options_mut().cache_frames = cache;
-        let (secs, actions) = agent.time_call("Go to the sofa", &history, &views)?;
+        let (secs, actions) = agent.time_call("Go to the sofa", &history, &views, 0)?;
         assert!(secs > 0.0 && actions.len() <= 5, "{secs} {actions:?}");
     }
     Ok(())
@@ -403,12 +404,8 @@ fn bf16_trains_and_unknown_devices_are_refused() -> Result<()> {
     );
     let dir = r.model_dir.expect("final checkpoint");
     let mut agent = umcot::policy::PolicyAgent::load(&dir, Default::default())?;
-    let views = lhvln::Views {
-        left: frame(Action::TurnLeft, 1),
-        front: frame(Action::TurnLeft, 2),
-        right: frame(Action::TurnLeft, 3),
-    };
-    let (_, actions) = agent.time_call("Go to the sofa", &[], &views)?;
+    let views = turn_left_views();
+    let (_, actions) = agent.time_call("Go to the sofa", &[], &views, 0)?;
     assert!(actions.len() <= 5);
 
     cfg.train.device = "gpu".into();
@@ -479,8 +476,7 @@ fn the_policy_decides_as_the_training_forward_predicts() -> Result<()> {
             front: load(&s.current[1])?,
             right: load(&s.current[2])?,
         };
-        let (_, got) =
-            agent.time_call_with_stops(&s.instruction, &history, &views, s.stop_count)?;
+        let (_, got) = agent.time_call(&s.instruction, &history, &views, s.stop_count)?;
         assert_eq!(got.first(), Some(want), "sample {}", s.slice_id);
         distinct.insert(format!("{want:?}"));
     }

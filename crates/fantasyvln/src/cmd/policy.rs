@@ -97,7 +97,7 @@ pub fn run(cmd: Cmd) -> anyhow::Result<i32> {
                         cache_frames: cache,
                         ..PolicyOptions::default()
                     };
-                    let (s, _) = agent.time_call(instruction, &history[..h], &views)?;
+                    let (s, _) = agent.time_call(instruction, &history[..h], &views, 0)?;
                     if r > 0 {
                         times[k].push(s);
                     }

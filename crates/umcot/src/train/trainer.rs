@@ -352,12 +352,8 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
 
     // Frame embeddings once (frozen tower) or, with trainable vision adapters, the frames'
     // patches (encoded in every step's graph); then every sample rendered in every mode.
-    let frames = if nav.spec.lora_vision {
-        Frames::Pixels(patch_store(&nav, &store, &usable, progress)?)
-    } else {
-        Frames::Embeds(embed_store(&mut nav, &store, &usable, progress)?)
-    };
-    let rendered = render_all(&nav, &store, &usable, &modes, frames.map())?;
+    let frames = frame_store(&mut nav, &store, &usable, progress)?;
+    let rendered = render_all(&nav, &store, &usable, &modes, &frames.by_hash)?;
 
     let action_ids = Tensor::new(&nav.action_ids(), &device)?;
     let sched = CosineSchedule::with_ratio(s.steps, s.warmup_ratio);
@@ -532,20 +528,11 @@ fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
     write_atomic(path, out.as_bytes())
 }
 
-/// What the batches feed the model per frame hash, with the frame's grid.
-enum Frames {
-    /// Merged embeddings of the frozen tower.
-    Embeds(HashMap<String, (Tensor, Grid)>),
-    /// Preprocessed patches for a trainable tower.
-    Pixels(HashMap<String, (Tensor, Grid)>),
-}
-
-impl Frames {
-    fn map(&self) -> &HashMap<String, (Tensor, Grid)> {
-        match self {
-            Frames::Embeds(m) | Frames::Pixels(m) => m,
-        }
-    }
+/// What the batches feed the model per frame hash, with the frame's grid: merged embeddings
+/// of the frozen tower, or (`pixels`) preprocessed patches for a trainable one.
+struct Frames {
+    by_hash: HashMap<String, (Tensor, Grid)>,
+    pixels: bool,
 }
 
 /// Every usable sample's unique frames, deduplicated by hash, in first-use order.
@@ -562,72 +549,52 @@ fn unique_frames<'a>(store: &'a SampleStore, usable: &[usize]) -> Vec<&'a crate:
     refs
 }
 
-/// The preprocessed patches of every frame (`[n_patches, patch_dim]`, f32), for a trainable
-/// vision tower. Kept as f16 would halve the memory; the tiny preset's 56-px views cost 75 kB.
-fn patch_store(
-    nav: &NavModel,
-    store: &SampleStore,
-    usable: &[usize],
-    progress: bool,
-) -> Result<HashMap<String, (Tensor, Grid)>> {
-    let refs = unique_frames(store, usable);
-    let bar = progress_bar(
-        progress,
-        refs.len(),
-        "patches",
-        "{prefix} [{bar:30}] {pos}/{len} frames {per_sec}",
-    );
-    let mut out = HashMap::with_capacity(refs.len());
-    for chunk in refs.chunks(256) {
-        let imgs: Vec<image::RgbImage> = chunk
-            .iter()
-            .map(|r| store.load_image(r))
-            .collect::<Result<_>>()?;
-        let (pixels, grids) = nav.processor.preprocess_batch(&imgs, nav.model.device())?;
-        let mut off = 0;
-        for (r, g) in chunk.iter().zip(grids) {
-            let n = g[0] * g[1] * g[2];
-            out.insert(r.hash.clone(), (pixels.narrow(0, off, n)?, g));
-            off += n;
-        }
-        bar.inc(chunk.len() as u64);
-    }
-    bar.finish_and_clear();
-    Ok(out)
-}
-
-fn embed_store(
+/// Prepares every frame once: with a frozen tower its merged embeddings, with trainable vision
+/// adapters (`lora_vision`) its patches `[n_patches, patch_dim]`, encoded in each step's graph.
+fn frame_store(
     nav: &mut NavModel,
     store: &SampleStore,
     usable: &[usize],
     progress: bool,
-) -> Result<HashMap<String, (Tensor, Grid)>> {
+) -> Result<Frames> {
+    let pixels = nav.spec.lora_vision;
     let refs = unique_frames(store, usable);
     let bar = progress_bar(
         progress,
         refs.len(),
-        "vision",
+        if pixels { "patches" } else { "vision" },
         "{prefix} [{bar:30}] {pos}/{len} frames {per_sec}",
     );
-    let mut out = HashMap::with_capacity(refs.len());
+    // Rows per grid cell: one per patch, or one per merged token.
+    let per_row = if pixels {
+        1
+    } else {
+        nav.model.config().vision.merge_unit()
+    };
+    let mut by_hash = HashMap::with_capacity(refs.len());
     for chunk in refs.chunks(64) {
         let imgs: Vec<image::RgbImage> = chunk
             .iter()
             .map(|r| store.load_image(r))
             .collect::<Result<_>>()?;
-        let views: Vec<&image::RgbImage> = imgs.iter().collect();
-        let (e, grids) = nav.embed_frames(&views)?;
+        let (rows, grids) = if pixels {
+            nav.processor.preprocess_batch(&imgs, nav.model.device())?
+        } else {
+            let views: Vec<&image::RgbImage> = imgs.iter().collect();
+            let out = nav.embed_frames(&views)?;
+            nav.clear_cache();
+            out
+        };
         let mut off = 0;
         for (r, g) in chunk.iter().zip(grids) {
-            let n = g[0] * g[1] * g[2] / nav.model.config().vision.merge_unit();
-            out.insert(r.hash.clone(), (e.narrow(0, off, n)?, g));
+            let n = g[0] * g[1] * g[2] / per_row;
+            by_hash.insert(r.hash.clone(), (rows.narrow(0, off, n)?, g));
             off += n;
         }
-        nav.clear_cache();
         bar.inc(chunk.len() as u64);
     }
     bar.finish_and_clear();
-    Ok(out)
+    Ok(Frames { by_hash, pixels })
 }
 
 fn render_all(
@@ -698,7 +665,7 @@ fn mode_batch(
     frames: &Frames,
     device: &Device,
 ) -> Result<ModeBatch<SeqBatch>> {
-    let embeds = frames.map();
+    let embeds = &frames.by_hash;
     let mut grids: Vec<Vec<Grid>> = Vec::with_capacity(seqs.len());
     let mut img: Vec<Option<Tensor>> = Vec::with_capacity(seqs.len());
     for r in seqs {
@@ -717,8 +684,8 @@ fn mode_batch(
         .map(|((r, g), e)| SeqInput {
             ids: &r.ids,
             grids: g,
-            image_embeds: e.as_ref().filter(|_| matches!(frames, Frames::Embeds(_))),
-            pixels: e.as_ref().filter(|_| matches!(frames, Frames::Pixels(_))),
+            image_embeds: e.as_ref().filter(|_| !frames.pixels),
+            pixels: e.as_ref().filter(|_| frames.pixels),
             rows: &r.rows,
         })
         .collect();
