@@ -22,6 +22,7 @@ pub struct HouseEnv {
     state: AgentState,
     robot: Robot,
     targets: Vec<Arc<DistanceField>>,
+    finishes: Vec<crate::expert::Finish>,
     collisions: usize,
 }
 
@@ -48,6 +49,7 @@ impl HouseEnv {
             },
             robot: Robot::Spot,
             targets: Vec::new(),
+            finishes: Vec::new(),
             collisions: 0,
         }
     }
@@ -83,6 +85,12 @@ impl Env for HouseEnv {
             .targets
             .iter()
             .map(|t| self.world.field(&t.category, &t.region))
+            .collect::<anyhow::Result<_>>()
+            .with_context(|| format!("episode {} in scene {}", episode.id, episode.scene))?;
+        self.finishes = episode
+            .targets
+            .iter()
+            .map(|t| self.world.finish(&t.category, &t.region))
             .collect::<anyhow::Result<_>>()
             .with_context(|| format!("episode {} in scene {}", episode.id, episode.scene))?;
         self.robot = episode.robot;
@@ -128,11 +136,13 @@ impl Env for HouseEnv {
     fn expert_action(&mut self, stage: usize) -> anyhow::Result<Action> {
         let f = self.target(stage)?.clone();
         let g = &self.world.house.grid;
+        let finish = self.finishes.get(stage).cloned().unwrap_or_default();
         Ok(expert::next_action(
             g,
             &f,
             self.world.house.params.agent_radius,
             self.state,
+            &finish,
         ))
     }
 

@@ -70,7 +70,7 @@ pub fn waypoint(
 }
 
 /// Signed angle in degrees from heading `yaw` to the direction `(dx, dz)`, in (-180, 180].
-fn relative_angle(yaw: i32, dx: f64, dz: f64) -> f64 {
+pub(crate) fn relative_angle(yaw: i32, dx: f64, dz: f64) -> f64 {
     // forward_dir(theta) = (-sin theta, -cos theta)  =>  theta = atan2(-dx, -dz).
     let want = (-dx).atan2(-dz).to_degrees();
     let have = (yaw - 180) as f64;
@@ -81,23 +81,65 @@ fn relative_angle(yaw: i32, dx: f64, dz: f64) -> f64 {
     d
 }
 
-/// The expert's next action at state `s` for the target of `field`.
-pub fn next_action(g: &Grid, field: &DistanceField, radius: f64, s: AgentState) -> Action {
+/// The turn that brings `(x, z)` within half a turn of the heading, or `None` when it is.
+fn turn_towards(s: AgentState, x: f64, z: f64) -> Option<Action> {
+    let ang = relative_angle(s.yaw, x - s.x, z - s.z);
+    let half = TURN_DEG as f64 / 2.0 + 1e-6;
+    if ang > half {
+        Some(Action::TurnLeft)
+    } else if ang < -half {
+        Some(Action::TurnRight)
+    } else {
+        None
+    }
+}
+
+/// How the expert ends a subtask.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Finish {
+    /// The expert stops once the geodesic distance is below this (m).
+    pub radius: f64,
+    /// Centres of the target's instances. When not empty, the expert first turns (in place) to
+    /// face the nearest one within half a turn, so the target is in the front view at `stop`.
+    pub face: Vec<(f64, f64)>,
+}
+
+impl Default for Finish {
+    /// LH-VLN's expert: stop within [`GOAL_RADIUS`], whatever the heading.
+    fn default() -> Finish {
+        Finish {
+            radius: GOAL_RADIUS,
+            face: Vec::new(),
+        }
+    }
+}
+
+/// The expert's next action at state `s` for the target of `field`, ending as `finish` says.
+pub fn next_action(
+    g: &Grid,
+    field: &DistanceField,
+    radius: f64,
+    s: AgentState,
+    finish: &Finish,
+) -> Action {
     let d0 = field.at(g, s.x, s.z);
-    if d0 < GOAL_RADIUS {
+    if d0 < finish.radius {
+        let nearest = finish.face.iter().min_by(|a, b| {
+            let da = (a.0 - s.x).powi(2) + (a.1 - s.z).powi(2);
+            let db = (b.0 - s.x).powi(2) + (b.1 - s.z).powi(2);
+            da.total_cmp(&db)
+        });
+        if let Some(turn) = nearest.and_then(|&(cx, cz)| turn_towards(s, cx, cz)) {
+            return turn;
+        }
         return Action::Stop;
     }
     if !d0.is_finite() {
         return Action::Stop;
     }
     if let Some((wx, wz)) = waypoint(g, field, radius, s.x, s.z) {
-        let ang = relative_angle(s.yaw, wx - s.x, wz - s.z);
-        let half = TURN_DEG as f64 / 2.0 + 1e-6;
-        if ang > half {
-            return Action::TurnLeft;
-        }
-        if ang < -half {
-            return Action::TurnRight;
+        if let Some(turn) = turn_towards(s, wx, wz) {
+            return turn;
         }
         let f = step(g, s, Action::MoveForward).state;
         if field.at(g, f.x, f.z) < d0 - 0.02 {

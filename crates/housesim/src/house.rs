@@ -18,6 +18,20 @@ pub enum Preset {
     Small,
     /// 6-9 rooms in about 15 x 11 m.
     Default,
+    /// 3 rooms in about 6.5 x 5 m, large furniture as the only targets and short subtasks:
+    /// what a random-init model trained for minutes on a CPU can learn to see (the quickstart).
+    Studio,
+}
+
+impl Preset {
+    /// The preset's name as written in configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Small => "small",
+            Preset::Default => "default",
+            Preset::Studio => "studio",
+        }
+    }
 }
 
 impl std::str::FromStr for Preset {
@@ -26,7 +40,8 @@ impl std::str::FromStr for Preset {
         match s {
             "small" => Ok(Preset::Small),
             "default" => Ok(Preset::Default),
-            _ => anyhow::bail!("unknown preset {s:?} (expected small or default)"),
+            "studio" => Ok(Preset::Studio),
+            _ => anyhow::bail!("unknown preset {s:?} (expected small, default or studio)"),
         }
     }
 }
@@ -52,6 +67,27 @@ pub struct HouseParams {
     pub rooms: (usize, usize),
     /// Smallest room side (m).
     pub min_side: f64,
+    /// How tasks pick their targets and starts.
+    pub tasks: TaskRules,
+}
+
+/// How the task generator picks targets and starts in a house.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TaskRules {
+    /// Carried items are small objects standing on furniture where possible (LH-VLN's
+    /// `Grab`/`Release` pattern); otherwise any target may be carried.
+    pub small_carried: bool,
+    /// Objects whose footprint (width x depth, m²) is smaller are never targets.
+    pub min_target_area: f64,
+    /// Least geodesic distance from the start to the first target (m).
+    pub min_start_distance: f64,
+    /// Least geodesic distance between consecutive targets (m).
+    pub min_target_gap: f64,
+    /// The expert stops once closer than this (m, geodesic; LH-VLN: 1 m, the success radius).
+    pub goal_radius: f64,
+    /// The expert turns to face the target before it stops (LH-VLN's does not), so that `stop`
+    /// can be told from the front view.
+    pub face_target: bool,
 }
 
 impl HouseParams {
@@ -67,6 +103,14 @@ impl HouseParams {
             depth: (9.5, 12.5),
             rooms: (6, 9),
             min_side: 2.6,
+            tasks: TaskRules {
+                small_carried: true,
+                min_target_area: 0.0,
+                min_start_distance: 3.0,
+                min_target_gap: 2.5,
+                goal_radius: crate::expert::GOAL_RADIUS,
+                face_target: false,
+            },
         };
         match p {
             Preset::Default => base,
@@ -74,6 +118,20 @@ impl HouseParams {
                 width: (8.5, 10.5),
                 depth: (6.5, 8.0),
                 rooms: (3, 5),
+                ..base
+            },
+            Preset::Studio => HouseParams {
+                width: (6.0, 7.0),
+                depth: (4.5, 5.5),
+                rooms: (3, 3),
+                tasks: TaskRules {
+                    small_carried: false,
+                    min_target_area: 0.25,
+                    min_start_distance: 2.0,
+                    min_target_gap: 2.0,
+                    goal_radius: 0.6,
+                    face_target: true,
+                },
                 ..base
             },
         }
@@ -571,8 +629,13 @@ impl House {
     }
 
     /// Objects that can be navigation targets (they snap to the navigable space).
+    /// Objects smaller than the preset's `min_target_area` are left out.
     pub fn targetable(&self) -> impl Iterator<Item = &Object> {
-        self.objects.iter().filter(|o| o.snap.is_some())
+        let min_area = self.params.tasks.min_target_area;
+        self.objects.iter().filter(move |o| {
+            let p = physique(&o.category);
+            o.snap.is_some() && p.width * p.depth >= min_area
+        })
     }
 }
 

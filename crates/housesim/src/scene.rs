@@ -100,10 +100,7 @@ impl SimParams {
 
     /// The seed of the house of `scene` (a pure function of version, preset, seed and id).
     pub fn house_seed(&self, scene: &str) -> u64 {
-        let preset = match self.preset {
-            Preset::Small => "small",
-            Preset::Default => "default",
-        };
+        let preset = self.preset.name();
         fnv1a(&format!(
             "{GENERATOR}/{}/{preset}/{}/{scene}",
             self.version, self.seed

@@ -9,7 +9,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::catalog::{physique, Placement};
-use crate::expert::{self, GOAL_RADIUS};
+use crate::expert;
 use crate::motion::{step, AgentState};
 use crate::world::World;
 
@@ -113,6 +113,35 @@ pub fn instruction(rng: &mut ChaCha8Rng, t: &[TaskTarget]) -> (String, Vec<Strin
     (capitalise(&text), subtasks)
 }
 
+/// The instruction and subtask list of a visiting task (no carrying): one `Move_to` per target,
+/// for houses whose targets are large furniture ([`crate::house::TaskRules::small_carried`] off).
+pub fn visit_instruction(rng: &mut ChaCha8Rng, t: &[TaskTarget]) -> (String, Vec<String>) {
+    let subtasks = t
+        .iter()
+        .map(|x| format_move_to(&x.category, &x.region.to_string()))
+        .collect();
+    let place = |x: &TaskTarget| format!("the {} in the {}", x.category, room_phrase(&x.room));
+    let mut text = match rng.random_range(0..3) {
+        0 => format!("go to {}", place(&t[0])),
+        1 => format!("walk to {}", place(&t[0])),
+        _ => format!("find {}", place(&t[0])),
+    };
+    for (i, x) in t.iter().enumerate().skip(1) {
+        let glue = if i + 1 == t.len() && t.len() > 2 {
+            ", and finally "
+        } else {
+            pick(rng, &[", then ", ", after that "])
+        };
+        text.push_str(glue);
+        text.push_str(&format!(
+            "{} {}",
+            pick(rng, &["go to", "visit", "find"]),
+            place(x)
+        ));
+    }
+    (capitalise(&text), subtasks)
+}
+
 /// Chooses the targets of a task with `n` subtasks: carried items are small objects where
 /// possible, consecutive targets lie in different rooms and at least 2.5 m apart.
 fn choose_targets(
@@ -135,8 +164,11 @@ fn choose_targets(
     if cands.len() < n {
         bail!("house has only {} targetable objects", cands.len());
     }
+    let rules = house.params.tasks;
     let portable: Vec<usize> = (0..cands.len())
-        .filter(|&i| physique(&cands[i].category).placement == Placement::OnTop)
+        .filter(|&i| {
+            rules.small_carried && physique(&cands[i].category).placement == Placement::OnTop
+        })
         .collect();
     let mut out: Vec<TaskTarget> = Vec::new();
     for k in 0..n {
@@ -170,7 +202,7 @@ fn choose_targets(
                 .map(|&k| f.dist[k] as f64)
                 .fold(f64::INFINITY, f64::min);
             let _ = g;
-            if d < 2.5 {
+            if d < rules.min_target_gap {
                 bail!("consecutive targets too close");
             }
         }
@@ -215,10 +247,13 @@ fn try_generate(rng: &mut ChaCha8Rng, world: &World, scene: &str) -> anyhow::Res
         .iter()
         .map(|t| world.field(&t.category, &t.region.to_string()))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    // Start: a random navigable cell at least 3 m (geodesic) from the first target.
+    // Start: a random navigable cell far enough (geodesic) from the first target.
     let g = &world.house.grid;
+    let min_start = world.house.params.tasks.min_start_distance;
     let start_cells: Vec<usize> = (0..g.nav.len())
-        .filter(|&k| g.nav[k] && fields[0].dist[k].is_finite() && fields[0].dist[k] > 3.0)
+        .filter(|&k| {
+            g.nav[k] && fields[0].dist[k].is_finite() && fields[0].dist[k] as f64 > min_start
+        })
         .collect();
     if start_cells.is_empty() {
         bail!("no start cell far enough from the first target");
@@ -227,8 +262,16 @@ fn try_generate(rng: &mut ChaCha8Rng, world: &World, scene: &str) -> anyhow::Res
     let (x, z) = g.center_of(k);
     let yaw = lhvln::Pose::wrap_yaw(rng.random_range(0..12) * 30);
     let start = AgentState { x, z, yaw };
-    let (trials, states, stages, geo) = rollout(world, &fields, start)?;
-    let (text, subtasks) = instruction(rng, &targets);
+    let finishes = targets
+        .iter()
+        .map(|t| world.finish(&t.category, &t.region.to_string()))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let (trials, states, stages, geo) = rollout(world, &fields, &finishes, start)?;
+    let (text, subtasks) = if world.house.params.tasks.small_carried {
+        instruction(rng, &targets)
+    } else {
+        visit_instruction(rng, &targets)
+    };
     let object: Vec<(String, String)> = targets
         .iter()
         .map(|t| {
@@ -274,6 +317,7 @@ type Rollout = (Vec<Trial>, Vec<AgentState>, Vec<usize>, Vec<f64>);
 pub fn rollout(
     world: &World,
     fields: &[std::sync::Arc<crate::geodesic::DistanceField>],
+    finishes: &[expert::Finish],
     start: AgentState,
 ) -> anyhow::Result<Rollout> {
     let g = &world.house.grid;
@@ -304,9 +348,9 @@ pub fn rollout(
         geo.push(d0);
         let mut m = 0;
         loop {
-            let a = expert::next_action(g, f, radius, cur);
+            let a = expert::next_action(g, f, radius, cur, &finishes[j]);
             if a == Action::Stop {
-                if f.at(g, cur.x, cur.z) >= GOAL_RADIUS {
+                if f.at(g, cur.x, cur.z) >= finishes[j].radius {
                     bail!("expert gave up on target {j}");
                 }
                 let (p, y) = rec(&cur);
@@ -433,6 +477,7 @@ pub fn step_instruction(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::expert::GOAL_RADIUS;
     use crate::house::{House, HouseParams, Preset};
 
     #[test]
@@ -470,6 +515,51 @@ mod tests {
                 );
             }
             assert!(t.config.task_instruction.len() > 20);
+        }
+    }
+
+    /// Studio tasks visit large furniture only, and the expert ends every subtask within the
+    /// preset's tighter goal radius, facing the target within half a turn.
+    #[test]
+    fn studio_experts_stop_close_and_facing_large_targets() {
+        use crate::catalog::physique;
+        use crate::motion::TURN_DEG;
+        let params = HouseParams::preset(Preset::Studio);
+        for house_seed in [3, 4, 5] {
+            let world = World::new(House::generate(params, house_seed));
+            for seed in 0..4 {
+                let t = generate(&world, "00001-abc", seed).unwrap();
+                assert!(t
+                    .config
+                    .subtask_list
+                    .iter()
+                    .all(|s| s.starts_with("Move_to")));
+                for (j, tt) in t.targets.iter().enumerate() {
+                    let ph = physique(&tt.category);
+                    assert!(
+                        ph.width * ph.depth >= params.tasks.min_target_area,
+                        "{tt:?}"
+                    );
+                    let region = tt.region.to_string();
+                    let f = world.field(&tt.category, &region).unwrap();
+                    let trial = &t.record.trials[j];
+                    let (last, yaw) = (trial.pos.last().unwrap(), *trial.yaw.last().unwrap());
+                    let d = f.at(&world.house.grid, last[0], last[2]);
+                    assert!(d < params.tasks.goal_radius, "stage {j}: {d} m away");
+                    let finish = world.finish(&tt.category, &region).unwrap();
+                    let off = finish
+                        .face
+                        .iter()
+                        .map(|&(cx, cz)| {
+                            crate::expert::relative_angle(yaw, cx - last[0], cz - last[2]).abs()
+                        })
+                        .fold(f64::INFINITY, f64::min);
+                    assert!(
+                        off <= TURN_DEG as f64 / 2.0 + 1e-6,
+                        "stage {j}: {off} deg off"
+                    );
+                }
+            }
         }
     }
 

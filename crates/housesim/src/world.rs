@@ -70,6 +70,31 @@ impl World {
         Ok(f)
     }
 
+    /// How the expert ends a subtask at (`category`, `region`), as the house's task rules say.
+    pub fn finish(&self, category: &str, region: &str) -> anyhow::Result<crate::expert::Finish> {
+        let rules = self.house.params.tasks;
+        let face = if rules.face_target {
+            let centres: Vec<(f64, f64)> = self
+                .house
+                .objects
+                .iter()
+                .filter(|o| o.category == category && o.room.to_string() == region)
+                .filter(|o| o.snap.is_some())
+                .map(|o| o.foot.center())
+                .collect();
+            if centres.is_empty() {
+                self.target_cells(category, region)?; // names the missing target
+            }
+            centres
+        } else {
+            Vec::new()
+        };
+        Ok(crate::expert::Finish {
+            radius: rules.goal_radius,
+            face,
+        })
+    }
+
     /// Geodesic distance from a state to the target of `field`.
     pub fn distance(&self, field: &DistanceField, s: &AgentState) -> f64 {
         field.at(&self.house.grid, s.x, s.z)

@@ -45,10 +45,119 @@ pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64, mode: ForwardMode) -> Res
 }
 
 /// Softmax over the last dimension.
+///
+/// The differentiable variant on CPU f32 is one fused op with a fused backward
+/// ([`SoftmaxLastDim`]): the composition of max, sub, exp, sum and div materialises five
+/// attention-sized tensors per layer and twice as many in the backward, which dominated training
+/// time on the tiny model.
 pub fn softmax_last(x: &Tensor, mode: ForwardMode) -> Result<Tensor> {
     match mode {
         ForwardMode::Inference => candle_nn::ops::softmax_last_dim(x),
+        ForwardMode::Differentiable if x.device().is_cpu() && x.dtype() == DType::F32 => {
+            x.contiguous()?.apply_op1(SoftmaxLastDim)
+        }
         ForwardMode::Differentiable => candle_nn::ops::softmax(x, D::Minus1),
+    }
+}
+
+/// Softmax over the last dimension of a contiguous CPU f32 tensor, with a backward.
+#[derive(Debug, Clone, Copy)]
+pub struct SoftmaxLastDim;
+
+fn contiguous_f32<'a>(
+    s: &'a candle_core::CpuStorage,
+    l: &candle_core::Layout,
+    what: &str,
+) -> Result<&'a [f32]> {
+    let candle_core::CpuStorage::F32(v) = s else {
+        candle_core::bail!(
+            "{what}: expected f32 storage, got {:?}",
+            candle_core::backend::BackendStorage::dtype(s)
+        );
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("{what}: expected a contiguous tensor"),
+    }
+}
+
+impl candle_core::CustomOp1 for SoftmaxLastDim {
+    fn name(&self) -> &'static str {
+        "softmax-last-dim-differentiable"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let x = contiguous_f32(s, l, "softmax")?;
+        let n = l.dims().last().copied().unwrap_or(1).max(1);
+        let mut y = vec![0f32; x.len()];
+        y.par_chunks_mut(n)
+            .zip(x.par_chunks(n))
+            .for_each(|(yr, xr)| {
+                let m = xr.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                if m == f32::NEG_INFINITY {
+                    // A fully masked row: as the composed softmax, NaN.
+                    yr.fill(f32::NAN);
+                    return;
+                }
+                let mut sum = 0f32;
+                for (o, &v) in yr.iter_mut().zip(xr) {
+                    *o = (v - m).exp();
+                    sum += *o;
+                }
+                let inv = 1.0 / sum;
+                yr.iter_mut().for_each(|o| *o *= inv);
+            });
+        Ok((candle_core::CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        let g = grad_res.contiguous()?;
+        Ok(Some(res.apply_op2_no_bwd(&g, &SoftmaxLastDimBackward)?))
+    }
+}
+
+/// `dx = y * (g - sum(g * y))` per row: the backward of [`SoftmaxLastDim`].
+#[derive(Debug, Clone, Copy)]
+struct SoftmaxLastDimBackward;
+
+impl candle_core::CustomOp2 for SoftmaxLastDimBackward {
+    fn name(&self) -> &'static str {
+        "softmax-last-dim-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let y = contiguous_f32(s1, l1, "softmax backward (output)")?;
+        let g = contiguous_f32(s2, l2, "softmax backward (gradient)")?;
+        if l1.dims() != l2.dims() {
+            candle_core::bail!(
+                "softmax backward: output {:?} and gradient {:?} differ in shape",
+                l1.dims(),
+                l2.dims()
+            );
+        }
+        let n = l1.dims().last().copied().unwrap_or(1).max(1);
+        let mut dx = vec![0f32; y.len()];
+        dx.par_chunks_mut(n)
+            .zip(y.par_chunks(n).zip(g.par_chunks(n)))
+            .for_each(|(dr, (yr, gr))| {
+                let dot: f32 = yr.iter().zip(gr).map(|(a, b)| a * b).sum();
+                for ((d, &a), &b) in dr.iter_mut().zip(yr).zip(gr) {
+                    *d = a * (b - dot);
+                }
+            });
+        Ok((candle_core::CpuStorage::F32(dx), l1.shape().clone()))
     }
 }
 
@@ -97,4 +206,40 @@ pub fn causal_mask(
         }
     }
     Tensor::from_vec(m, (rows, cols), device)?.to_dtype(dtype)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// The fused differentiable softmax equals candle's composition in value and gradient,
+    /// masked (-inf) entries included.
+    #[test]
+    fn fused_softmax_matches_the_composition_and_its_gradient() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 3.0, (2, 3, 5, 7), &dev)?;
+        let mask = causal_mask(5, 2, DType::F32, &dev)?.reshape((1, 1, 5, 7))?;
+        let x = Var::from_tensor(&x.broadcast_add(&mask)?)?;
+        // A fixed upstream gradient: d/dx sum(w * softmax(x)).
+        let w = Tensor::randn(0f32, 1.0, (2, 3, 5, 7), &dev)?;
+        let grad_of = |y: Tensor| -> Result<Tensor> {
+            let loss = (y * &w)?.sum_all()?;
+            Ok(loss
+                .backward()?
+                .get(x.as_tensor())
+                .cloned()
+                .expect("gradient"))
+        };
+        let fused = softmax_last(x.as_tensor(), ForwardMode::Differentiable)?;
+        let composed = candle_nn::ops::softmax(x.as_tensor(), D::Minus1)?;
+        let diff = (&fused - &composed)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff < 1e-6, "values differ by {diff}");
+        let (gf, gc) = (grad_of(fused)?, grad_of(composed)?);
+        let gdiff = (&gf - &gc)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(gdiff < 1e-6, "gradients differ by {gdiff}");
+        // Not trivially zero: the gradient carries signal.
+        assert!(gc.abs()?.max_all()?.to_scalar::<f32>()? > 1e-3);
+        Ok(())
+    }
 }

@@ -31,17 +31,18 @@ pub const TINY_CONFIG: &str = include_str!("presets/tiny.json");
 pub const SPEC_FILE: &str = "nav_model.json";
 
 /// Which base model, how images are sized, and the LoRA settings.
+///
+/// In TOML every key but `preset` may be left out; a missing key takes the preset's default
+/// ([`ModelSpec::tiny`] or [`ModelSpec::dir`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(try_from = "PartialModelSpec")]
 pub struct ModelSpec {
     /// `tiny` (the built-in random-init architecture with the small BPE tokenizer) or `dir`
     /// (a hub checkpoint directory, e.g. Qwen2.5-VL-3B/7B-Instruct).
     pub preset: String,
     /// The checkpoint directory of the `dir` preset.
-    #[serde(default)]
     pub model_dir: Option<PathBuf>,
     /// Seed of the random base weights (`tiny`) and of the LoRA init.
-    #[serde(default)]
     pub seed: u64,
     /// Images are resized to at most `image_side²` pixels (multiples of 28) before the vision
     /// tower: 112 gives 16 merged tokens per view.
@@ -53,23 +54,59 @@ pub struct ModelSpec {
     /// LoRA dropout (candle's dropout is not seeded: keep 0 for bit-exact resume).
     pub lora_dropout: f64,
     /// Computation dtype: `f32`, `bf16` or `f16`.
-    #[serde(default = "default_dtype")]
     pub dtype: String,
     /// Std of seeded Gaussian noise added to the new token rows after their mean init. A
     /// random-init base (`tiny`) needs it: with identical rows the four gating pairs are
     /// indistinguishable until training separates them. 0 keeps the plain mean init.
-    #[serde(default)]
     pub new_rows_noise: f64,
     /// LoRA on the vision tower too (patch embedding, blocks, merger). The paper keeps a
     /// pretrained tower frozen (LoRA on the merger optional); a random-init base (`tiny`) has no
     /// useful frozen features, so it learns them through these adapters. Training then encodes
     /// the frames in the graph of every step instead of once.
-    #[serde(default)]
     pub lora_vision: bool,
 }
 
 fn default_dtype() -> String {
     "f32".into()
+}
+
+/// A `[model]` table as written: any key but `preset` may be missing.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PartialModelSpec {
+    preset: String,
+    model_dir: Option<PathBuf>,
+    seed: Option<u64>,
+    image_side: Option<usize>,
+    lora_r: Option<usize>,
+    lora_alpha: Option<f64>,
+    lora_dropout: Option<f64>,
+    dtype: Option<String>,
+    new_rows_noise: Option<f64>,
+    lora_vision: Option<bool>,
+}
+
+impl TryFrom<PartialModelSpec> for ModelSpec {
+    type Error = String;
+    fn try_from(p: PartialModelSpec) -> std::result::Result<ModelSpec, String> {
+        let base = match p.preset.as_str() {
+            "tiny" => ModelSpec::tiny(0),
+            "dir" => ModelSpec::dir(PathBuf::new(), 0),
+            other => return Err(format!("model preset {other:?} is not one of tiny, dir")),
+        };
+        Ok(ModelSpec {
+            preset: p.preset,
+            model_dir: p.model_dir,
+            seed: p.seed.unwrap_or(base.seed),
+            image_side: p.image_side.unwrap_or(base.image_side),
+            lora_r: p.lora_r.unwrap_or(base.lora_r),
+            lora_alpha: p.lora_alpha.unwrap_or(base.lora_alpha),
+            lora_dropout: p.lora_dropout.unwrap_or(base.lora_dropout),
+            dtype: p.dtype.unwrap_or(base.dtype),
+            new_rows_noise: p.new_rows_noise.unwrap_or(base.new_rows_noise),
+            lora_vision: p.lora_vision.unwrap_or(base.lora_vision),
+        })
+    }
 }
 
 impl ModelSpec {
@@ -365,6 +402,43 @@ impl NavModel {
     pub fn action_ids(&self) -> [u32; 4] {
         let t = &self.tokens;
         [t.stop, t.left, t.forward, t.right]
+    }
+
+    /// The training forward's logits of the first action in `sample`'s `mode` answer,
+    /// teacher-forced on the prompt (its images loaded as `frames`, in
+    /// [`crate::store::Sample::images`] order): the four action logits in
+    /// [`NavModel::action_ids`] order, and the index there of the answer's own first action.
+    pub fn first_action_logits(
+        &mut self,
+        sample: &crate::store::Sample,
+        frames: &[&RgbImage],
+        mode: crate::Mode,
+    ) -> Result<(usize, [f32; 4])> {
+        let actions = self.action_ids();
+        let (embeds, grids) = self.embed_frames(frames)?;
+        let enc = self.encode(&sample.prompt(mode), &grids, Some(&sample.answer(mode)?))?;
+        // The logits at t predict token t + 1: the first answer token that is an action.
+        let t = (0..enc.input_ids.len().saturating_sub(1))
+            .find(|&t| enc.answer_mask[t + 1] && actions.contains(&enc.input_ids[t + 1]))
+            .with_context(|| {
+                format!("sample {}: no action token in the answer", sample.slice_id)
+            })?;
+        let truth = actions
+            .iter()
+            .position(|&a| a == enc.input_ids[t + 1])
+            .context("an action id")?;
+        let batch = build_batch(
+            self,
+            &[SeqInput {
+                ids: &enc.input_ids,
+                grids: &grids,
+                image_embeds: Some(&embeds),
+                pixels: None,
+                rows: &[t],
+            }],
+        )?;
+        let logits = self.gathered_logits(&batch, false)?.to_vec2::<f32>()?;
+        Ok((truth, actions.map(|a| logits[0][a as usize])))
     }
 
     /// Number of merged vision tokens of one view.

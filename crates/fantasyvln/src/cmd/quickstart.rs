@@ -265,6 +265,7 @@ pub fn quickstart_config(
             warmup_ratio: 0.05,
             max_grad_norm: 1.0,
             alignment,
+            cot_every: 1,
             seed: 0,
             checkpoint_every: 50,
             keep_checkpoints: 2,

@@ -37,7 +37,8 @@ pub struct GenArgs {
     /// View size in pixels (square).
     #[arg(long, default_value_t = 366)]
     size: u32,
-    /// House size preset: small or default.
+    /// House size preset: small, default or studio (3 rooms, large-furniture targets, an
+    /// expert that stops facing them).
     #[arg(long, default_value = "default")]
     preset: Preset,
 }

@@ -76,6 +76,14 @@ pub struct ModeStats {
     pub token_acc: f64,
     /// Action-token accuracy.
     pub action_acc: f64,
+    /// Share of the `stop` action targets predicted as `stop` (argmax over the four actions):
+    /// the decision the LH-VLN success metrics hinge on, and a rare token (a majority-action
+    /// model scores 0 here at a fine `action_acc`). `None` when the iteration had no `stop`.
+    #[serde(default)]
+    pub stop_recall: Option<f64>,
+    /// `stop` action targets seen in the iteration.
+    #[serde(default)]
+    pub stop_targets: usize,
     /// Soft CE of the branch's actions against the non-CoT targets (CoT branches; optimised with
     /// `paper`, only measured with `none`).
     pub align: Option<f64>,
@@ -113,9 +121,30 @@ pub struct StepSettings {
     pub max_grad_norm: f64,
 }
 
-fn action_accuracy(logits: &Tensor, t: &BranchTargets, action_ids: &Tensor) -> Result<f64> {
+/// Turns the summed `stop` hits of every mode into a recall (`None` without `stop` targets).
+fn finish_stop_recall(mut stats: IterationStats) -> IterationStats {
+    for e in stats.modes.values_mut() {
+        e.stop_recall = match (e.stop_recall, e.stop_targets) {
+            (Some(hits), n) if n > 0 => Some(hits / n as f64),
+            _ => None,
+        };
+    }
+    stats
+}
+
+/// Argmax hits over the four actions at a batch's action positions.
+#[derive(Debug, Clone, Copy, Default)]
+struct ActionHits {
+    /// Hit rate over all action positions.
+    acc: f64,
+    /// Positions whose target is `stop`, and how many of them were predicted `stop`.
+    stops: usize,
+    stop_hits: usize,
+}
+
+fn action_accuracy(logits: &Tensor, t: &BranchTargets, action_ids: &Tensor) -> Result<ActionHits> {
     if t.action_positions.is_empty() {
-        return Ok(0.0);
+        return Ok(ActionHits::default());
     }
     let logq = action_log_probs(logits, &t.action_positions, action_ids)?;
     let pred = logq.argmax(1)?.to_vec1::<u32>()?;
@@ -127,7 +156,21 @@ fn action_accuracy(logits: &Tensor, t: &BranchTargets, action_ids: &Tensor) -> R
         .zip(&pred)
         .filter(|(&(b, p), &k)| tgt[b][p] == ids[k as usize])
         .count();
-    Ok(hits as f64 / t.action_positions.len() as f64)
+    // `ids` is in `Action::id` order: stop first.
+    let is_stop = |(&(b, p), _): &(&(usize, usize), &u32)| tgt[b][p] == ids[0];
+    let stops = t.action_positions.iter().zip(&pred).filter(is_stop).count();
+    let stop_hits = t
+        .action_positions
+        .iter()
+        .zip(&pred)
+        .filter(is_stop)
+        .filter(|(_, &k)| k == 0)
+        .count();
+    Ok(ActionHits {
+        acc: hits as f64 / t.action_positions.len() as f64,
+        stops,
+        stop_hits,
+    })
 }
 
 /// Runs one training iteration over the micro-batches `micro` (each holds one batch per
@@ -147,12 +190,15 @@ pub fn train_iteration<M: BranchModel>(
                   mode: Mode,
                   loss: f64,
                   acc: f64,
-                  aacc: f64,
+                  aacc: ActionHits,
                   al: Option<f64>| {
         let e = stats.modes.entry(mode.name().to_string()).or_default();
         e.loss += loss * scale;
         e.token_acc += acc * scale;
-        e.action_acc += aacc * scale;
+        e.action_acc += aacc.acc * scale;
+        e.stop_targets += aacc.stops;
+        // Summed hits for now; divided by `stop_targets` once the iteration is done.
+        *e.stop_recall.get_or_insert(0.0) += aacc.stop_hits as f64;
         if let Some(a) = al {
             *e.align.get_or_insert(0.0) += a * scale;
         }
@@ -187,7 +233,7 @@ pub fn train_iteration<M: BranchModel>(
             .grad_norms
             .push(opt.clipped_step(&grads, s.lr, s.max_grad_norm, n_micro)?);
         stats.optimizer_steps = 1;
-        return Ok(stats);
+        return Ok(finish_stop_recall(stats));
     }
 
     // Phase 1: the non-CoT step.
@@ -320,7 +366,7 @@ pub fn train_iteration<M: BranchModel>(
         stats.align = Some(align_sum / align_n as f64);
         stats.align_kl = Some(kl_sum / align_n as f64);
     }
-    Ok(stats)
+    Ok(finish_stop_recall(stats))
 }
 
 #[cfg(test)]
@@ -413,6 +459,9 @@ mod tests {
         let (a0, a1) = (first.align.unwrap(), last.align.unwrap());
         assert!(a1 < a0 * 0.7, "alignment did not fall: {a0} -> {a1}");
         assert!(last.modes["non_cot"].loss < first.modes["non_cot"].loss);
+        // One `stop` target per mode (position 1); the trained non-CoT branch predicts it.
+        assert_eq!(first.modes["non_cot"].stop_targets, 1);
+        assert_eq!(last.modes["non_cot"].stop_recall, Some(1.0));
 
         let mut model = toy()?;
         let params = vec![

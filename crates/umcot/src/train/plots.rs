@@ -50,8 +50,8 @@ fn per_mode(
         .collect()
 }
 
-/// Writes `loss.png`, `action_accuracy.png` and, when the run measured it, `alignment.png`
-/// into `dir`; returns the files written.
+/// Writes `loss.png`, `action_accuracy.png` and, when the run measured them, `stop_recall.png`
+/// and `alignment.png` into `dir`; returns the files written.
 pub fn write_plots(metrics: &Path, dir: &Path) -> Result<Vec<PathBuf>> {
     let recs = read_metrics(metrics)?;
     if recs.is_empty() {
@@ -84,19 +84,38 @@ pub fn write_plots(metrics: &Path, dir: &Path) -> Result<Vec<PathBuf>> {
     }
     written.push(save(&acc, &dir.join("action_accuracy.png"))?);
 
-    let kl = per_mode(&recs, |s| s.align_kl);
-    if !kl.is_empty() {
-        let mut chart = Chart::new(
-            format!("KL(non-CoT targets || CoT branch) on actions (moving average of {w})"),
-            "iteration",
-            "KL (nats)",
-        );
-        for s in kl {
-            chart = chart.with_series(s);
-        }
-        written.push(save(&chart, &dir.join("alignment.png"))?);
-    }
+    let stop = Chart::new(
+        format!("stop recall: stop targets predicted stop (moving average of {w})"),
+        "iteration",
+        "recall",
+    );
+    let stop_series = per_mode(&recs, |s| s.stop_recall);
+    written.extend(save_if_any(
+        stop,
+        stop_series,
+        &dir.join("stop_recall.png"),
+    )?);
+
+    let kl = Chart::new(
+        format!("KL(non-CoT targets || CoT branch) on actions (moving average of {w})"),
+        "iteration",
+        "KL (nats)",
+    );
+    let kl_series = per_mode(&recs, |s| s.align_kl);
+    written.extend(save_if_any(kl, kl_series, &dir.join("alignment.png"))?);
     Ok(written)
+}
+
+/// Saves `chart` with `series` to `path` unless there is no series (a figure the run did not
+/// measure).
+fn save_if_any(mut chart: Chart, series: Vec<Series>, path: &Path) -> Result<Option<PathBuf>> {
+    if series.is_empty() {
+        return Ok(None);
+    }
+    for s in series {
+        chart = chart.with_series(s);
+    }
+    save(&chart, path).map(Some)
 }
 
 fn save(chart: &Chart, path: &Path) -> Result<PathBuf> {

@@ -86,6 +86,11 @@ pub struct TrainSettings {
     pub max_grad_norm: f64,
     /// `paper` (Algorithm 1), `mean` (the official release: mean of the four losses), `none`.
     pub alignment: Alignment,
+    /// The CoT branches take part in every `cot_every`-th iteration only; the others are the
+    /// non-CoT step alone (Algorithm 1's first step). 1 is the paper. A CoT branch costs 10 to
+    /// 40 times the tokens of the non-CoT answer, so on a CPU budget a larger value buys the
+    /// inference-time (non-CoT) branch many more updates.
+    pub cot_every: usize,
     /// Seed of the data order.
     pub seed: u64,
     /// Steps between checkpoints (0: only at the end).
@@ -129,6 +134,7 @@ impl Default for TrainSettings {
             warmup_ratio: 0.05,
             max_grad_norm: 1.0,
             alignment: Alignment::Paper,
+            cot_every: 1,
             seed: 0,
             checkpoint_every: 100,
             keep_checkpoints: 2,
@@ -174,6 +180,12 @@ impl TrainConfig {
             );
         }
         ensure!(self.train.steps > 0, "train.steps must be > 0");
+        ensure!(self.train.cot_every > 0, "train.cot_every must be > 0");
+        ensure!(
+            self.train.cot_every == 1 || modes.contains(&Mode::NonCot),
+            "train.cot_every = {} needs non_cot in data.modes (it is what the other iterations train)",
+            self.train.cot_every
+        );
         ensure!(self.train.batch_size > 0, "train.batch_size must be > 0");
         ensure!(self.train.grad_accum > 0, "train.grad_accum must be > 0");
         ensure!(self.train.lr > 0.0, "train.lr must be > 0");
@@ -381,10 +393,15 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
     while state.step < stop_at {
         let t0 = Instant::now();
         let picks: Vec<usize> = (0..per_iter).map(|k| order.at(state.cursor + k)).collect();
+        // Iterations 1, 1 + k, 1 + 2k, ... carry the CoT branches (all of them with k = 1).
+        let with_cot = state.step.is_multiple_of(s.cot_every);
         let mut micro = Vec::with_capacity(s.grad_accum);
         for chunk in picks.chunks(s.batch_size) {
             let mut batches = Vec::with_capacity(modes.len());
             for (mi, &mode) in modes.iter().enumerate() {
+                if !with_cot && mode != Mode::NonCot {
+                    continue;
+                }
                 let seqs: Vec<&Rendered> = chunk.iter().map(|&k| &rendered[k][mi]).collect();
                 batches.push(mode_batch(&nav, mode, &seqs, &frames, &device)?);
             }
@@ -708,4 +725,51 @@ fn mode_batch(
             action_positions: positions,
         },
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<TrainConfig> {
+        let cfg: TrainConfig = toml::from_str(text)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// A `[model]` table may name only the preset and what differs; the rest is the preset's.
+    #[test]
+    fn model_keys_default_per_preset() -> Result<()> {
+        let c = parse("[model]\npreset = \"tiny\"\nimage_side = 56\n[data]\nsamples = \"s\"\n")?;
+        assert_eq!(
+            c.model,
+            ModelSpec {
+                image_side: 56,
+                ..ModelSpec::tiny(0)
+            }
+        );
+        let c = parse("[model]\npreset = \"dir\"\nmodel_dir = \"m\"\n[data]\nsamples = \"s\"\n")?;
+        assert_eq!(c.model, ModelSpec::dir("m".into(), 0));
+        let e = parse("[model]\npreset = \"tiny\"\nlora_rank = 8\n[data]\nsamples = \"s\"\n")
+            .unwrap_err();
+        assert!(format!("{e:#}").contains("lora_rank"), "{e:#}");
+        let e = parse("[model]\npreset = \"huge\"\n[data]\nsamples = \"s\"\n").unwrap_err();
+        assert!(format!("{e:#}").contains("huge"), "{e:#}");
+        Ok(())
+    }
+
+    /// `cot_every` defaults to the paper's 1, must be positive and needs the non-CoT branch.
+    #[test]
+    fn cot_every_is_validated() -> Result<()> {
+        let c = parse("[data]\nsamples = \"s\"\n")?;
+        assert_eq!(c.train.cot_every, 1);
+        let e = parse("[data]\nsamples = \"s\"\n[train]\ncot_every = 0\n").unwrap_err();
+        assert!(format!("{e:#}").contains("cot_every"), "{e:#}");
+        let e = parse(
+            "[data]\nsamples = \"s\"\nmodes = [\"t_cot\"]\n[train]\nalignment = \"mean\"\ncot_every = 2\n",
+        )
+        .unwrap_err();
+        assert!(format!("{e:#}").contains("non_cot"), "{e:#}");
+        Ok(())
+    }
 }
