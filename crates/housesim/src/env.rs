@@ -21,8 +21,8 @@ pub struct HouseEnv {
     size: u32,
     state: AgentState,
     robot: Robot,
-    targets: Vec<Arc<DistanceField>>,
-    finishes: Vec<crate::expert::Finish>,
+    /// Per stage: the target's distance field and how the expert ends there.
+    targets: Vec<(Arc<DistanceField>, crate::expert::Finish)>,
     collisions: usize,
 }
 
@@ -49,7 +49,6 @@ impl HouseEnv {
             },
             robot: Robot::Spot,
             targets: Vec::new(),
-            finishes: Vec::new(),
             collisions: 0,
         }
     }
@@ -69,7 +68,7 @@ impl HouseEnv {
         self.collisions
     }
 
-    fn target(&self, stage: usize) -> anyhow::Result<&Arc<DistanceField>> {
+    fn target(&self, stage: usize) -> anyhow::Result<&(Arc<DistanceField>, crate::expert::Finish)> {
         self.targets.get(stage).with_context(|| {
             format!(
                 "stage {stage} out of range ({} targets)",
@@ -84,13 +83,10 @@ impl Env for HouseEnv {
         self.targets = episode
             .targets
             .iter()
-            .map(|t| self.world.field(&t.category, &t.region))
-            .collect::<anyhow::Result<_>>()
-            .with_context(|| format!("episode {} in scene {}", episode.id, episode.scene))?;
-        self.finishes = episode
-            .targets
-            .iter()
-            .map(|t| self.world.finish(&t.category, &t.region))
+            .map(|t| {
+                let field = self.world.field(&t.category, &t.region)?;
+                Ok((field, self.world.finish(&t.category, &t.region)?))
+            })
             .collect::<anyhow::Result<_>>()
             .with_context(|| format!("episode {} in scene {}", episode.id, episode.scene))?;
         self.robot = episode.robot;
@@ -129,20 +125,18 @@ impl Env for HouseEnv {
     }
 
     fn distance_to_target(&mut self, stage: usize) -> anyhow::Result<f64> {
-        let f = self.target(stage)?.clone();
-        Ok(self.world.distance(&f, &self.state))
+        let (field, _) = self.target(stage)?;
+        Ok(self.world.distance(field, &self.state))
     }
 
     fn expert_action(&mut self, stage: usize) -> anyhow::Result<Action> {
-        let f = self.target(stage)?.clone();
-        let g = &self.world.house.grid;
-        let finish = self.finishes.get(stage).cloned().unwrap_or_default();
+        let (field, finish) = self.target(stage)?;
         Ok(expert::next_action(
-            g,
-            &f,
+            &self.world.house.grid,
+            field,
             self.world.house.params.agent_radius,
             self.state,
-            &finish,
+            finish,
         ))
     }
 

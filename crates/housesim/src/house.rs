@@ -18,8 +18,9 @@ pub enum Preset {
     Small,
     /// 6-9 rooms in about 15 x 11 m.
     Default,
-    /// 3 rooms in about 6.5 x 5 m, large furniture as the only targets and short subtasks:
-    /// what a random-init model trained for minutes on a CPU can learn to see (the quickstart).
+    /// 3 rooms in about 6.5 x 5 m, large furniture as the only targets, short subtasks and an
+    /// expert that stops facing the target: an easier visual task than LH-VLN's, for small
+    /// models (the quickstart's tiny model still does not learn it in minutes; see the README).
     Studio,
 }
 

@@ -143,7 +143,8 @@ pub fn visit_instruction(rng: &mut ChaCha8Rng, t: &[TaskTarget]) -> (String, Vec
 }
 
 /// Chooses the targets of a task with `n` subtasks: carried items are small objects where
-/// possible, consecutive targets lie in different rooms and at least 2.5 m apart.
+/// possible (with [`crate::house::TaskRules::small_carried`]), consecutive targets lie in
+/// different rooms and at least `min_target_gap` apart.
 fn choose_targets(
     rng: &mut ChaCha8Rng,
     world: &World,

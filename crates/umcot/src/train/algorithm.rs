@@ -84,6 +84,10 @@ pub struct ModeStats {
     /// `stop` action targets seen in the iteration.
     #[serde(default)]
     pub stop_targets: usize,
+    /// How many of them were predicted `stop` (summed over micro-batches; `stop_recall` is
+    /// derived from it when the iteration ends).
+    #[serde(skip)]
+    stop_hits: usize,
     /// Soft CE of the branch's actions against the non-CoT targets (CoT branches; optimised with
     /// `paper`, only measured with `none`).
     pub align: Option<f64>,
@@ -121,13 +125,10 @@ pub struct StepSettings {
     pub max_grad_norm: f64,
 }
 
-/// Turns the summed `stop` hits of every mode into a recall (`None` without `stop` targets).
+/// Derives every mode's stop recall from its summed counts (`None` without `stop` targets).
 fn finish_stop_recall(mut stats: IterationStats) -> IterationStats {
     for e in stats.modes.values_mut() {
-        e.stop_recall = match (e.stop_recall, e.stop_targets) {
-            (Some(hits), n) if n > 0 => Some(hits / n as f64),
-            _ => None,
-        };
+        e.stop_recall = (e.stop_targets > 0).then(|| e.stop_hits as f64 / e.stop_targets as f64);
     }
     stats
 }
@@ -150,22 +151,16 @@ fn action_accuracy(logits: &Tensor, t: &BranchTargets, action_ids: &Tensor) -> R
     let pred = logq.argmax(1)?.to_vec1::<u32>()?;
     let ids = action_ids.to_vec1::<u32>()?;
     let tgt = t.targets.to_vec2::<u32>()?;
-    let hits = t
-        .action_positions
-        .iter()
-        .zip(&pred)
-        .filter(|(&(b, p), &k)| tgt[b][p] == ids[k as usize])
-        .count();
     // `ids` is in `Action::id` order: stop first.
-    let is_stop = |(&(b, p), _): &(&(usize, usize), &u32)| tgt[b][p] == ids[0];
-    let stops = t.action_positions.iter().zip(&pred).filter(is_stop).count();
-    let stop_hits = t
-        .action_positions
-        .iter()
-        .zip(&pred)
-        .filter(is_stop)
-        .filter(|(_, &k)| k == 0)
-        .count();
+    let (mut hits, mut stops, mut stop_hits) = (0, 0, 0);
+    for (&(b, p), &k) in t.action_positions.iter().zip(&pred) {
+        let hit = tgt[b][p] == ids[k as usize];
+        hits += usize::from(hit);
+        if tgt[b][p] == ids[0] {
+            stops += 1;
+            stop_hits += usize::from(hit);
+        }
+    }
     Ok(ActionHits {
         acc: hits as f64 / t.action_positions.len() as f64,
         stops,
@@ -197,8 +192,7 @@ pub fn train_iteration<M: BranchModel>(
         e.token_acc += acc * scale;
         e.action_acc += aacc.acc * scale;
         e.stop_targets += aacc.stops;
-        // Summed hits for now; divided by `stop_targets` once the iteration is done.
-        *e.stop_recall.get_or_insert(0.0) += aacc.stop_hits as f64;
+        e.stop_hits += aacc.stop_hits;
         if let Some(a) = al {
             *e.align.get_or_insert(0.0) += a * scale;
         }
