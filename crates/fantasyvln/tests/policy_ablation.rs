@@ -43,3 +43,39 @@ fn ablation_refuses_an_unknown_variant_before_generating_data() {
         out.display()
     );
 }
+
+#[test]
+fn quickstart_names_a_bad_setting_before_generating_data() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("qs");
+    let o = out.to_str().unwrap();
+    for (flag, value, needle) in [
+        ("--preset", "castle", "castle"),
+        ("--temperature", "-1", "--temperature"),
+        ("--cot-every", "0", "cot_every"),
+        ("--alignment", "best", "best"),
+    ] {
+        let arg = format!("{flag}={value}");
+        let err = common::run_err(&["quickstart", "--out", o, &arg]);
+        assert!(err.contains(needle), "{flag} {value}: {err}");
+        assert!(!out.exists(), "{flag} {value}: wrote {o} before failing");
+    }
+}
+
+#[test]
+fn eval_refuses_a_negative_temperature() {
+    let err = common::run_err(&[
+        "eval",
+        "--data",
+        "no-such-data",
+        "--agent",
+        "fantasyvln",
+        "--temperature=-0.5",
+        "--out",
+        "unused.jsonl",
+    ]);
+    assert!(
+        err.contains("--temperature") && err.contains("-0.5"),
+        "{err}"
+    );
+}

@@ -142,14 +142,7 @@ impl Physique {
 }
 
 /// A stable 64-bit FNV-1a hash of a string (used for per-category looks and seeds).
-pub fn fnv1a(s: &str) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in s.bytes() {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    h
-}
+pub use lhvln::fnv1a;
 
 /// The physique of a category: exact entries for common furniture, keyword rules otherwise.
 pub fn physique(category: &str) -> Physique {

@@ -22,6 +22,11 @@ pub enum Preset {
     /// expert that stops facing the target: an easier visual task than LH-VLN's, for small
     /// models (the quickstart's tiny model still does not learn it in minutes; see the README).
     Studio,
+    /// One open room of about 5.5 x 4.5 m holding six pieces of furniture that look nothing
+    /// alike ([`ARENA_FURNITURE`]), the studio's task rules, consecutive targets in the same
+    /// room: the target is mostly in one of the three views and `stop` has a clear cue. Still
+    /// not learnt by the tiny model in minutes (see the README).
+    Arena,
 }
 
 impl Preset {
@@ -31,6 +36,7 @@ impl Preset {
             Preset::Small => "small",
             Preset::Default => "default",
             Preset::Studio => "studio",
+            Preset::Arena => "arena",
         }
     }
 }
@@ -42,7 +48,8 @@ impl std::str::FromStr for Preset {
             "small" => Ok(Preset::Small),
             "default" => Ok(Preset::Default),
             "studio" => Ok(Preset::Studio),
-            _ => anyhow::bail!("unknown preset {s:?} (expected small, default or studio)"),
+            "arena" => Ok(Preset::Arena),
+            _ => anyhow::bail!("unknown preset {s:?} (expected small, default, studio or arena)"),
         }
     }
 }
@@ -68,6 +75,9 @@ pub struct HouseParams {
     pub rooms: (usize, usize),
     /// Smallest room side (m).
     pub min_side: f64,
+    /// When set, every room holds exactly these categories (each once, where it fits) instead
+    /// of the benchmark's per-room-type draw: a fixed palette of distinct looks.
+    pub furniture: Option<&'static [&'static str]>,
     /// How tasks pick their targets and starts.
     pub tasks: TaskRules,
 }
@@ -89,6 +99,8 @@ pub struct TaskRules {
     /// The expert turns to face the target before it stops (LH-VLN's does not), so that `stop`
     /// can be told from the front view.
     pub face_target: bool,
+    /// Consecutive targets lie in different rooms (LH-VLN's rule; off in one-room houses).
+    pub cross_rooms: bool,
 }
 
 impl HouseParams {
@@ -104,6 +116,7 @@ impl HouseParams {
             depth: (9.5, 12.5),
             rooms: (6, 9),
             min_side: 2.6,
+            furniture: None,
             tasks: TaskRules {
                 small_carried: true,
                 min_target_area: 0.0,
@@ -111,7 +124,17 @@ impl HouseParams {
                 min_target_gap: 2.5,
                 goal_radius: crate::expert::GOAL_RADIUS,
                 face_target: false,
+                cross_rooms: true,
             },
+        };
+        let studio_tasks = TaskRules {
+            small_carried: false,
+            min_target_area: 0.25,
+            min_start_distance: 2.0,
+            min_target_gap: 2.0,
+            goal_radius: 0.6,
+            face_target: true,
+            cross_rooms: true,
         };
         match p {
             Preset::Default => base,
@@ -125,19 +148,33 @@ impl HouseParams {
                 width: (6.0, 7.0),
                 depth: (4.5, 5.5),
                 rooms: (3, 3),
+                tasks: studio_tasks,
+                ..base
+            },
+            Preset::Arena => HouseParams {
+                width: (5.0, 6.0),
+                depth: (4.0, 5.0),
+                rooms: (1, 1),
+                furniture: Some(&ARENA_FURNITURE),
                 tasks: TaskRules {
-                    small_carried: false,
-                    min_target_area: 0.25,
-                    min_start_distance: 2.0,
-                    min_target_gap: 2.0,
-                    goal_radius: 0.6,
-                    face_target: true,
+                    cross_rooms: false,
+                    ..studio_tasks
                 },
                 ..base
             },
         }
     }
 }
+
+/// The arena's furniture: large categories whose colours and patterns differ at a glance.
+pub const ARENA_FURNITURE: [&str; 6] = [
+    "bed",
+    "couch",
+    "armchair",
+    "wardrobe",
+    "refrigerator",
+    "plant",
+];
 
 /// An axis-aligned rectangle `[x0, x1] x [z0, z1]` in metres.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -387,12 +424,17 @@ impl House {
             };
             let zones = self.door_zones(r);
             let area = room.interior.area();
-            let budget = ((area / 1.6).round() as usize).clamp(4, 18);
+            let mut budget = ((area / 1.6).round() as usize).clamp(4, 18);
             let mut chosen: Vec<&str> = Vec::new();
-            for (i, (cat, p)) in rt.objects.iter().enumerate() {
-                // The most frequent category always appears; others by their frequency.
-                if i == 0 || rng.random::<f64>() < *p {
-                    chosen.push(cat);
+            if let Some(palette) = self.params.furniture {
+                chosen.extend(palette.iter().copied());
+                budget = palette.len();
+            } else {
+                for (i, (cat, p)) in rt.objects.iter().enumerate() {
+                    // The most frequent category always appears; others by their frequency.
+                    if i == 0 || rng.random::<f64>() < *p {
+                        chosen.push(cat);
+                    }
                 }
             }
             // Large furniture first so that small items find hosts.

@@ -144,7 +144,7 @@ pub fn visit_instruction(rng: &mut ChaCha8Rng, t: &[TaskTarget]) -> (String, Vec
 
 /// Chooses the targets of a task with `n` subtasks: carried items are small objects where
 /// possible (with [`crate::house::TaskRules::small_carried`]), consecutive targets lie in
-/// different rooms and at least `min_target_gap` apart.
+/// different rooms (with [`crate::house::TaskRules::cross_rooms`]) and at least `min_target_gap` apart.
 fn choose_targets(
     rng: &mut ChaCha8Rng,
     world: &World,
@@ -185,9 +185,9 @@ fn choose_targets(
             .filter(|&i| {
                 let c = &cands[i];
                 !out.contains(c)
-                    && out
-                        .last()
-                        .is_none_or(|p| p.region != c.region && p.category != c.category)
+                    && out.last().is_none_or(|p| {
+                        (p.region != c.region || !rules.cross_rooms) && p.category != c.category
+                    })
             })
             .collect();
         if ok.is_empty() {
@@ -559,6 +559,40 @@ mod tests {
                         off <= TURN_DEG as f64 / 2.0 + 1e-6,
                         "stage {j}: {off} deg off"
                     );
+                }
+            }
+        }
+    }
+
+    /// Arena houses are one room holding the whole palette; its tasks visit distinct palette
+    /// pieces in that room, consecutive targets differ, and the expert stops close to each.
+    #[test]
+    fn arena_tasks_visit_distinct_palette_furniture_in_one_room() {
+        use crate::house::ARENA_FURNITURE;
+        let params = HouseParams::preset(Preset::Arena);
+        for house_seed in [3, 4, 5] {
+            let house = House::generate(params, house_seed);
+            assert_eq!(house.rooms.len(), 1);
+            let mut cats: Vec<&str> = house.objects.iter().map(|o| o.category.as_str()).collect();
+            cats.sort();
+            let mut palette = ARENA_FURNITURE.to_vec();
+            palette.sort();
+            assert!(cats.len() >= 4, "house {house_seed}: {cats:?}");
+            assert!(cats.iter().all(|c| palette.contains(c)), "{cats:?}");
+            cats.dedup();
+            assert_eq!(cats.len(), house.objects.len(), "a palette piece twice");
+            let world = World::new(house);
+            for seed in 0..4 {
+                let t = generate(&world, "00001-abc", seed).unwrap();
+                for pair in t.targets.windows(2) {
+                    assert_eq!(pair[0].region, pair[1].region);
+                    assert_ne!(pair[0].category, pair[1].category);
+                }
+                for (j, tt) in t.targets.iter().enumerate() {
+                    let f = world.field(&tt.category, &tt.region.to_string()).unwrap();
+                    let last = t.record.trials[j].pos.last().unwrap();
+                    let d = f.at(&world.house.grid, last[0], last[2]);
+                    assert!(d < params.tasks.goal_radius, "stage {j}: {d} m away");
                 }
             }
         }

@@ -17,7 +17,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use candle_core::Device;
 use image::RgbImage;
-use lhvln::{Action, Agent, Episode, Observation, Privileged};
+use lhvln::{fnv1a, Action, Agent, Episode, Observation, Privileged};
 use qwen25vl::generate::{GenerateOptions, Generator, Prompt, Sampling};
 
 use crate::navmodel::NavModel;
@@ -34,6 +34,14 @@ pub struct PolicyOptions {
     pub max_cot_tokens: usize,
     /// Reuse frame embeddings across steps.
     pub cache_frames: bool,
+    /// Softmax temperature of the decoding; 0 is arg-max (the default). Above 0 the agent
+    /// samples its actions from the learnt distribution, seeded per episode and call (see
+    /// [`PolicyOptions::seed`]): an uncertain `stop` is then taken in proportion to its
+    /// probability instead of never.
+    pub temperature: f64,
+    /// Seed of the sampling; a call's seed mixes it with the episode id and the call index, so
+    /// results do not depend on which worker ran an episode.
+    pub seed: u64,
 }
 
 impl Default for PolicyOptions {
@@ -42,7 +50,21 @@ impl Default for PolicyOptions {
             mode: Mode::NonCot,
             max_cot_tokens: 768,
             cache_frames: true,
+            temperature: 0.0,
+            seed: 0,
         }
+    }
+}
+
+impl PolicyOptions {
+    /// Checks the settings a user gives (the temperature is finite and not negative).
+    pub fn validate(&self) -> Result<()> {
+        anyhow::ensure!(
+            self.temperature.is_finite() && self.temperature >= 0.0,
+            "temperature {} must be a finite number >= 0 (0: arg-max)",
+            self.temperature
+        );
+        Ok(())
     }
 }
 
@@ -51,6 +73,8 @@ pub struct PolicyAgent {
     nav: NavModel,
     opts: PolicyOptions,
     instruction: String,
+    /// Hash of the current episode's id (part of the sampling seed).
+    episode_hash: u64,
     history: VecDeque<RgbImage>,
     last: Option<Arc<lhvln::Views>>,
     last_action: Option<Action>,
@@ -80,6 +104,7 @@ impl PolicyAgent {
             nav,
             opts,
             instruction: String::new(),
+            episode_hash: 0,
             history: VecDeque::new(),
             last: None,
             last_action: None,
@@ -126,6 +151,19 @@ impl PolicyAgent {
         Ok((t0.elapsed().as_secs_f64(), actions))
     }
 
+    /// The decoding of the current call: arg-max, or sampling seeded by (seed, episode, call).
+    fn sampling(&self) -> Sampling {
+        if self.opts.temperature <= 0.0 {
+            return Sampling::Greedy;
+        }
+        let call = (self.calls as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        Sampling::Sample {
+            temperature: self.opts.temperature,
+            top_p: 1.0,
+            seed: self.opts.seed ^ self.episode_hash ^ call,
+        }
+    }
+
     /// Decides the next chunk of actions from the current views.
     fn decide(&mut self, views: &lhvln::Views, stops: usize) -> Result<Vec<Action>> {
         let t0 = Instant::now();
@@ -149,6 +187,7 @@ impl PolicyAgent {
         let mut ids = self.nav.encode(&text, &grids, None)?.input_ids;
         let t = self.nav.tokens;
         let action_ids = self.nav.action_ids();
+        let sampling = self.sampling();
         let opts = if mode == Mode::NonCot {
             // The non-CoT answer's fixed prefix, then at most 5 action tokens.
             ids.extend([
@@ -160,14 +199,14 @@ impl PolicyAgent {
             ]);
             GenerateOptions {
                 max_new_tokens: WINDOW_SIZE,
-                sampling: Sampling::Greedy,
+                sampling,
                 allowed_tokens: Some(action_ids.to_vec()),
                 stop_tokens: vec![t.stop],
             }
         } else {
             GenerateOptions {
                 max_new_tokens: self.opts.max_cot_tokens,
-                sampling: Sampling::Greedy,
+                sampling,
                 allowed_tokens: None,
                 stop_tokens: vec![t.answer_end, self.nav.tokenizer.specials().im_end],
             }
@@ -207,6 +246,7 @@ impl Agent for PolicyAgent {
 
     fn reset(&mut self, episode: &Episode) -> Result<()> {
         self.instruction = episode.instruction.clone();
+        self.episode_hash = fnv1a(&episode.id);
         self.history.clear();
         self.queue.clear();
         self.last = None;

@@ -484,6 +484,18 @@ fn bf16_trains_and_unknown_devices_are_refused() -> Result<()> {
     Ok(())
 }
 
+/// A stored sample's history frames and current views, as the agent would see them.
+fn stored_views(store: &umcot::SampleStore, s: &Sample) -> Result<(Vec<RgbImage>, lhvln::Views)> {
+    let load = |r: &ImageRef| store.load_image(r);
+    let history = s.history.iter().map(load).collect::<Result<_>>()?;
+    let views = lhvln::Views {
+        left: load(&s.current[0])?,
+        front: load(&s.current[1])?,
+        right: load(&s.current[2])?,
+    };
+    Ok((history, views))
+}
+
 /// The policy agent prompts the network exactly as training does: on every sample of a store,
 /// its first decoded action equals the argmax over the action tokens of the training forward
 /// (teacher-forced chat encoding of prompt + answer) at the first action position.
@@ -503,6 +515,7 @@ fn the_policy_decides_as_the_training_forward_predicts() -> Result<()> {
         .expect("checkpoint");
     let mut nav = NavModel::load(&dir, &candle_core::Device::Cpu)?;
     let mut expected = Vec::new();
+    let mut first_logits: Option<[f32; 4]> = None;
     for s in store.samples() {
         let frames: Vec<RgbImage> = s
             .images()
@@ -510,6 +523,7 @@ fn the_policy_decides_as_the_training_forward_predicts() -> Result<()> {
             .collect::<Result<_>>()?;
         let refs: Vec<&RgbImage> = frames.iter().collect();
         let (_, logits) = nav.first_action_logits(s, &refs, umcot::Mode::NonCot)?;
+        first_logits.get_or_insert(logits);
         let best = (0..4)
             .max_by(|&a, &b| logits[a].total_cmp(&logits[b]))
             .unwrap();
@@ -518,18 +532,76 @@ fn the_policy_decides_as_the_training_forward_predicts() -> Result<()> {
     let mut agent = umcot::policy::PolicyAgent::new(nav, Default::default());
     let mut distinct = std::collections::BTreeSet::new();
     for (s, want) in store.samples().iter().zip(&expected) {
-        let load = |r: &ImageRef| store.load_image(r);
-        let history: Vec<RgbImage> = s.history.iter().map(load).collect::<Result<_>>()?;
-        let views = lhvln::Views {
-            left: load(&s.current[0])?,
-            front: load(&s.current[1])?,
-            right: load(&s.current[2])?,
-        };
+        let (history, views) = stored_views(&store, s)?;
         let (_, got) = agent.time_call(&s.instruction, &history, &views, s.stop_count)?;
         assert_eq!(got.first(), Some(want), "sample {}", s.slice_id);
         distinct.insert(format!("{want:?}"));
     }
     // A constant prediction would make the comparison weak: the random net varies with input.
     assert!(distinct.len() > 1, "{distinct:?}");
+
+    // With a temperature of 1 the first action is drawn from softmax(logits): over many seeds
+    // its frequencies match the probabilities (within 4 standard errors), and two agents with
+    // one seed make the same calls.
+    let s = &store.samples()[0];
+    let (history, views) = stored_views(&store, s)?;
+    let first_logits = first_logits.expect("a sample");
+    let max = first_logits
+        .iter()
+        .cloned()
+        .fold(f32::NEG_INFINITY, f32::max);
+    let exp: Vec<f64> = first_logits
+        .iter()
+        .map(|&l| ((l - max) as f64).exp())
+        .collect();
+    let probs: Vec<f64> = exp.iter().map(|e| e / exp.iter().sum::<f64>()).collect();
+    let draws = 300;
+    let mut counts = [0usize; 4];
+    let mut call = |seed: u64| -> Result<Vec<Action>> {
+        *agent.options_mut() = umcot::policy::PolicyOptions {
+            temperature: 1.0,
+            seed,
+            ..Default::default()
+        };
+        Ok(agent
+            .time_call(&s.instruction, &history, &views, s.stop_count)?
+            .1)
+    };
+    for seed in 0..draws {
+        let chunk = call(seed)?;
+        counts[chunk[0].id()] += 1;
+    }
+    let sampled = umcot::policy::PolicyOptions {
+        temperature: 1.0,
+        seed: 7,
+        ..Default::default()
+    };
+    let mut chunks = Vec::new();
+    for _ in 0..2 {
+        let mut a = umcot::policy::PolicyAgent::load(&dir, sampled)?;
+        let mut calls = Vec::new();
+        for _ in 0..4 {
+            calls.push(
+                a.time_call(&s.instruction, &history, &views, s.stop_count)?
+                    .1,
+            );
+        }
+        chunks.push(calls);
+    }
+    assert_eq!(chunks[0], chunks[1]);
+    assert!(
+        chunks[0].windows(2).any(|w| w[0] != w[1]) || probs.iter().any(|&p| p > 0.99),
+        "every call drew the same chunk: {:?}",
+        chunks[0]
+    );
+    for a in 0..4 {
+        let p = probs[a];
+        let f = counts[a] as f64 / draws as f64;
+        let se = (p * (1.0 - p) / draws as f64).sqrt().max(1e-3);
+        assert!(
+            (f - p).abs() <= 4.0 * se,
+            "action {a}: sampled {f:.3}, softmax {p:.3} (counts {counts:?}, probs {probs:?})"
+        );
+    }
     Ok(())
 }

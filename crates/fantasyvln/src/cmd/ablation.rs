@@ -14,7 +14,7 @@ use umcot::train::plots::read_metrics;
 use umcot::train::{train, Alignment, RunOptions};
 
 use super::quickstart::{
-    ensure_dataset, ensure_samples, eval_agent, metric_table, quickstart_config, DOMAIN_VQVAE,
+    eval_agent, metric_table, policy_options, quickstart_config, DataPlan, Policy, DOMAIN_VQVAE,
 };
 
 /// Arguments of `fantasyvln ablation`.
@@ -44,6 +44,15 @@ pub struct Args {
     /// The VAR tokenizer for the V-CoT tokens.
     #[arg(long, default_value = DOMAIN_VQVAE)]
     vqvae: PathBuf,
+    /// House preset of the generated dataset: small, arena, studio or default.
+    #[arg(long, default_value = "small")]
+    preset: String,
+    /// The CoT branches train on every k-th iteration (1: the paper).
+    #[arg(long, default_value_t = 1)]
+    cot_every: usize,
+    /// Decoding temperature of the trained policies (0: arg-max).
+    #[arg(long, default_value_t = 0.0)]
+    temperature: f64,
 }
 
 /// One row of the ablation: which modes, which coupling.
@@ -99,10 +108,17 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             "--only {name:?} is not one of non_cot_only, paper, none, mean"
         );
     }
+    let plan = DataPlan {
+        scenes: args.scenes,
+        tasks_per_scene: args.tasks_per_scene,
+        seed: args.seed,
+        preset: args.preset.parse().context("--preset")?,
+        vqvae: &args.vqvae,
+    };
+    let options = policy_options(args.temperature, args.seed)?;
     let data = args.out.join("data");
-    ensure_dataset(&data, args.scenes, args.tasks_per_scene, args.seed, &say)?;
     let samples = args.out.join("samples");
-    ensure_samples(&data, &samples, args.seed, &args.vqvae, true, &say)?;
+    plan.ensure(&data, &samples, true, &say)?;
 
     let dataset = Dataset::open(&data)?;
     let mut episodes = dataset.episodes(Split::Test, false)?;
@@ -113,7 +129,11 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     let mut rows = Vec::new();
     for name in ["random", "forward", "oracle"] {
         let out = args.out.join(format!("results_{name}.jsonl"));
-        let (m, aps) = eval_agent(&data, &episodes, name, &args.out, args.seed, &out, true)?;
+        let baseline = Policy {
+            model_dir: &args.out,
+            options,
+        };
+        let (m, aps) = eval_agent(&data, &episodes, name, &baseline, args.seed, &out, true)?;
         table.push((name.to_string(), m, aps));
     }
     for v in VARIANTS
@@ -127,6 +147,8 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             v.alignment,
         );
         cfg.data.modes = v.modes.iter().map(|m| m.to_string()).collect();
+        cfg.train.cot_every = args.cot_every;
+        cfg.validate()?;
         say(format!("training {} ({})", v.name, v.what));
         let report = train(
             &cfg,
@@ -153,11 +175,15 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             episodes.len()
         ));
         let out = args.out.join(format!("results_{}.jsonl", v.name));
+        let policy = Policy {
+            model_dir: &model_dir,
+            options,
+        };
         let (m, aps) = eval_agent(
             &data,
             &episodes,
             "fantasyvln",
-            &model_dir,
+            &policy,
             args.seed,
             &out,
             true,

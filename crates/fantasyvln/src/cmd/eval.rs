@@ -38,6 +38,10 @@ pub struct Args {
     /// Do not reuse frame embeddings across steps (to measure the cache's effect).
     #[arg(long)]
     no_frame_cache: bool,
+    /// Decoding temperature of the policy: 0 (default) takes the arg-max action, above 0 samples
+    /// from the learnt distribution (seeded by `--seed`, the episode and the call).
+    #[arg(long, default_value_t = 0.0)]
+    temperature: f64,
     /// Seed of the random agent and of `--random-start`.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -87,6 +91,8 @@ struct AgentSpec {
     mode: String,
     /// Not `--no-frame-cache` (the policy).
     cache_frames: bool,
+    /// `--temperature` (the policy).
+    temperature: f64,
     /// `--seed`.
     seed: u64,
 }
@@ -107,6 +113,8 @@ fn build_agent(spec: &AgentSpec) -> anyhow::Result<Box<dyn Agent>> {
             let opts = umcot::policy::PolicyOptions {
                 mode: umcot::Mode::from_name(&spec.mode)?,
                 cache_frames: spec.cache_frames,
+                temperature: spec.temperature,
+                seed: spec.seed,
                 ..Default::default()
             };
             Ok(Box::new(umcot::policy::PolicyAgent::load(dir, opts)?))
@@ -170,6 +178,12 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         args.agent,
         AGENTS.join(", ")
     );
+    umcot::policy::PolicyOptions {
+        temperature: args.temperature,
+        ..Default::default()
+    }
+    .validate()
+    .context("--temperature")?;
     let dataset = Dataset::open(&args.data)?;
     let mut episodes = dataset
         .episodes(split, args.step_tasks)
@@ -204,6 +218,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         checkpoint: args.checkpoint.clone(),
         mode: args.mode.clone(),
         cache_frames: !args.no_frame_cache,
+        temperature: args.temperature,
     };
     let make_agent_fn = || build_agent(&spec);
     let opts = EvalOptions {

@@ -42,6 +42,10 @@ pub struct Args {
     /// Dataset seed.
     #[arg(long, default_value_t = 7)]
     seed: u64,
+    /// House preset of the generated dataset: small (3-5 rooms), arena (one room, six distinct
+    /// pieces of furniture), studio (3 rooms, large targets) or default.
+    #[arg(long, default_value = "small")]
+    preset: String,
     /// Training iterations.
     #[arg(long, default_value_t = 120)]
     steps: usize,
@@ -51,6 +55,13 @@ pub struct Args {
     /// Alignment of the CoT branches: paper, mean or none.
     #[arg(long, default_value = "paper")]
     alignment: String,
+    /// The CoT branches train on every k-th iteration, the non-CoT step alone in between
+    /// (1: the paper's Algorithm 1 on every iteration).
+    #[arg(long, default_value_t = 1)]
+    cot_every: usize,
+    /// Decoding temperature of the trained policy (0: arg-max).
+    #[arg(long, default_value_t = 0.0)]
+    temperature: f64,
 }
 
 /// Parses an alignment name (`paper`, `mean`, `none`).
@@ -73,18 +84,27 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         }
     };
 
-    // 1-2. Dataset and samples.
-    ensure_dataset(&data, args.scenes, args.tasks_per_scene, args.seed, &say)?;
+    // 1-2. Dataset and samples (every setting checked before anything is written).
+    let plan = DataPlan {
+        scenes: args.scenes,
+        tasks_per_scene: args.tasks_per_scene,
+        seed: args.seed,
+        preset: args.preset.parse().context("--preset")?,
+        vqvae: &args.vqvae,
+    };
+    let options = policy_options(args.temperature, args.seed)?;
     let samples = args.out.join("samples");
-    ensure_samples(&data, &samples, args.seed, &args.vqvae, !args.json, &say)?;
-
-    // 3. Training.
-    let cfg = quickstart_config(
+    let mut cfg = quickstart_config(
         &samples,
         &args.out.join("run"),
         args.steps,
         alignment(&args.alignment)?,
     );
+    cfg.train.cot_every = args.cot_every;
+    cfg.validate()?;
+    plan.ensure(&data, &samples, !args.json, &say)?;
+
+    // 3. Training.
     say(format!(
         "training the tiny preset for {} iterations (alignment {})",
         args.steps, args.alignment
@@ -107,6 +127,10 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     ));
 
     // 4. Evaluation on the test split.
+    let policy = Policy {
+        model_dir: &model_dir,
+        options,
+    };
     let dataset = Dataset::open(&data)?;
     let episodes = dataset.episodes(Split::Test, false)?;
     let mut agents = BTreeMap::new();
@@ -117,9 +141,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             episodes.len()
         ));
         let out = args.out.join(format!("results_{name}.jsonl"));
-        let (m, aps) = eval_agent(
-            &data, &episodes, name, &model_dir, args.seed, &out, !args.json,
-        )?;
+        let (m, aps) = eval_agent(&data, &episodes, name, &policy, args.seed, &out, !args.json)?;
         table.push((name, m, aps));
         let mut v = serde_json::to_value(m)?;
         v["APS"] = json!(aps);
@@ -145,20 +167,69 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     Ok(0)
 }
 
-/// Generates the small-house dataset (views of 112 px) into `data` unless it is there; the
-/// dataset appears whole or not at all (written beside it, then renamed).
+/// What the quickstart and the ablation generate and prepare.
+pub struct DataPlan<'a> {
+    /// Scenes of the generated dataset.
+    pub scenes: usize,
+    /// Tasks per scene.
+    pub tasks_per_scene: usize,
+    /// Dataset and augmentation seed.
+    pub seed: u64,
+    /// House preset.
+    pub preset: housesim::Preset,
+    /// The VAR tokenizer for the V-CoT tokens.
+    pub vqvae: &'a Path,
+}
+
+impl DataPlan<'_> {
+    /// Generates the dataset into `data` and prepares its train split into `samples`, each
+    /// unless already complete there.
+    pub fn ensure(
+        &self,
+        data: &Path,
+        samples: &Path,
+        progress: bool,
+        say: &dyn Fn(String),
+    ) -> anyhow::Result<()> {
+        ensure_dataset(
+            data,
+            self.scenes,
+            self.tasks_per_scene,
+            self.seed,
+            self.preset,
+            say,
+        )?;
+        ensure_samples(data, samples, self.seed, self.vqvae, progress, say)
+    }
+}
+
+/// The policy's decoding settings from `--temperature` (checked: finite, >= 0) and the seed.
+pub fn policy_options(temperature: f64, seed: u64) -> anyhow::Result<PolicyOptions> {
+    let opts = PolicyOptions {
+        temperature,
+        seed,
+        ..PolicyOptions::default()
+    };
+    opts.validate().context("--temperature")?;
+    Ok(opts)
+}
+
+/// Generates the dataset (houses of `preset`, views of 112 px) into `data` unless it is there;
+/// the dataset appears whole or not at all (written beside it, then renamed).
 pub fn ensure_dataset(
     data: &Path,
     scenes: usize,
     tasks_per_scene: usize,
     seed: u64,
+    preset: housesim::Preset,
     say: &dyn Fn(String),
 ) -> anyhow::Result<()> {
     if data.join("fantasyvln_sim.json").exists() {
         return Ok(());
     }
     say(format!(
-        "generating {scenes} small houses x {tasks_per_scene} tasks into {}",
+        "generating {scenes} {} houses x {tasks_per_scene} tasks into {}",
+        preset.name(),
         data.display()
     ));
     let opts = housesim::dataset::GenOptions {
@@ -166,7 +237,7 @@ pub fn ensure_dataset(
         tasks_per_scene,
         seed,
         size: 112,
-        preset: housesim::Preset::Small,
+        preset,
     };
     let parent = data.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
@@ -274,12 +345,21 @@ pub fn quickstart_config(
     }
 }
 
-/// Evaluates one agent on `episodes`; returns the `result` bucket and the APS.
+/// The trained policy an evaluation runs: its checkpoint and decoding settings.
+pub struct Policy<'a> {
+    /// The checkpoint (a run's `checkpoints/step-N` or its `model` directory).
+    pub model_dir: &'a Path,
+    /// Mode, temperature, seed.
+    pub options: PolicyOptions,
+}
+
+/// Evaluates one agent on `episodes` (`fantasyvln` is `policy`); returns the `result` bucket
+/// and the APS.
 pub fn eval_agent(
     data: &Path,
     episodes: &[Episode],
     name: &str,
-    model_dir: &Path,
+    policy: &Policy,
     seed: u64,
     out: &Path,
     progress: bool,
@@ -290,8 +370,8 @@ pub fn eval_agent(
     let make_agent = || -> anyhow::Result<Box<dyn Agent>> {
         if name == "fantasyvln" {
             Ok(Box::new(PolicyAgent::load(
-                model_dir,
-                PolicyOptions::default(),
+                policy.model_dir,
+                policy.options,
             )?))
         } else {
             lhvln::agents::make_agent(name, seed)

@@ -37,8 +37,9 @@ pub struct GenArgs {
     /// View size in pixels (square).
     #[arg(long, default_value_t = 366)]
     size: u32,
-    /// House size preset: small, default or studio (3 rooms, large-furniture targets, an
-    /// expert that stops facing them).
+    /// House size preset: small, default, studio (3 rooms, large-furniture targets, an
+    /// expert that stops facing them) or arena (one room, six distinct pieces of furniture, the
+    /// studio's expert).
     #[arg(long, default_value = "default")]
     preset: Preset,
 }
