@@ -104,16 +104,6 @@ pub struct Finish {
     pub face: Vec<(f64, f64)>,
 }
 
-impl Default for Finish {
-    /// LH-VLN's expert: stop within [`GOAL_RADIUS`], whatever the heading.
-    fn default() -> Finish {
-        Finish {
-            radius: GOAL_RADIUS,
-            face: Vec::new(),
-        }
-    }
-}
-
 /// The expert's next action at state `s` for the target of `field`, ending as `finish` says.
 pub fn next_action(
     g: &Grid,

@@ -197,12 +197,10 @@ fn choose_targets(
         if let Some(p) = out.last() {
             let f = world.field(&c.category, &c.region.to_string())?;
             let cells = world.target_cells(&p.category, &p.region.to_string())?;
-            let g = &house.grid;
             let d = cells
                 .iter()
                 .map(|&k| f.dist[k] as f64)
                 .fold(f64::INFINITY, f64::min);
-            let _ = g;
             if d < rules.min_target_gap {
                 bail!("consecutive targets too close");
             }

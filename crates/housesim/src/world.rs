@@ -9,7 +9,7 @@ use image::RgbImage;
 use lhvln::{Robot, Views};
 
 use crate::geodesic::DistanceField;
-use crate::house::House;
+use crate::house::{House, Object};
 use crate::motion::AgentState;
 use crate::render::{Camera, Renderer, Visibility};
 
@@ -36,23 +36,30 @@ impl World {
         }
     }
 
-    /// Navigable cells the instances of `category` in region `region` snap to; an unknown
-    /// target is an error naming it.
-    pub fn target_cells(&self, category: &str, region: &str) -> anyhow::Result<Vec<usize>> {
-        let cells: Vec<usize> = self
+    /// The reachable instances of `category` in region `region` (those that snapped to a
+    /// navigable cell); an unknown target is an error naming it.
+    fn reachable_instances(&self, category: &str, region: &str) -> anyhow::Result<Vec<&Object>> {
+        let found: Vec<&Object> = self
             .house
             .objects
             .iter()
             .filter(|o| o.category == category && o.room.to_string() == region)
-            .filter_map(|o| o.snap)
+            .filter(|o| o.snap.is_some())
             .collect();
-        if cells.is_empty() {
+        if found.is_empty() {
             bail!(
                 "target {category:?} in region {region:?}: no such reachable object in this house ({} rooms)",
                 self.house.rooms.len()
             );
         }
-        Ok(cells)
+        Ok(found)
+    }
+
+    /// Navigable cells the instances of `category` in region `region` snap to; an unknown
+    /// target is an error naming it.
+    pub fn target_cells(&self, category: &str, region: &str) -> anyhow::Result<Vec<usize>> {
+        let found = self.reachable_instances(category, region)?;
+        Ok(found.iter().filter_map(|o| o.snap).collect())
     }
 
     /// The (cached) distance field of a target.
@@ -74,18 +81,8 @@ impl World {
     pub fn finish(&self, category: &str, region: &str) -> anyhow::Result<crate::expert::Finish> {
         let rules = self.house.params.tasks;
         let face = if rules.face_target {
-            let centres: Vec<(f64, f64)> = self
-                .house
-                .objects
-                .iter()
-                .filter(|o| o.category == category && o.room.to_string() == region)
-                .filter(|o| o.snap.is_some())
-                .map(|o| o.foot.center())
-                .collect();
-            if centres.is_empty() {
-                self.target_cells(category, region)?; // names the missing target
-            }
-            centres
+            let found = self.reachable_instances(category, region)?;
+            found.iter().map(|o| o.foot.center()).collect()
         } else {
             Vec::new()
         };

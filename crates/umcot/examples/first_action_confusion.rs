@@ -18,18 +18,14 @@ fn main() -> Result<()> {
     let mut prob_sum = [0f64; 4];
     let step = (store.len() / limit).max(1);
     for s in store.samples().iter().step_by(step).take(limit) {
-        let frames: Vec<RgbImage> = s
-            .images()
-            .map(|r| store.load_image(r))
-            .collect::<Result<_>>()?;
+        let frames = store.load_images(s)?;
         let refs: Vec<&RgbImage> = frames.iter().collect();
         let (truth, logits) = nav.first_action_logits(s, &refs, umcot::Mode::NonCot)?;
-        let l: Vec<f64> = logits.iter().map(|&x| x as f64).collect();
-        let m = l.iter().cloned().fold(f64::MIN, f64::max);
-        let z: f64 = l.iter().map(|x| (x - m).exp()).sum();
-        let best = (0..4).max_by(|&a, &b| l[a].total_cmp(&l[b])).unwrap_or(0);
+        let best = (0..4)
+            .max_by(|&a, &b| logits[a].total_cmp(&logits[b]))
+            .unwrap_or(0);
         confusion[truth][best] += 1;
-        prob_sum[truth] += (l[truth] - m).exp() / z;
+        prob_sum[truth] += var::sample::softmax(&logits)[truth] as f64;
     }
     println!("rows: truth, columns: argmax, both in the order stop, left, forward, right");
     for (k, row) in confusion.iter().enumerate() {

@@ -338,6 +338,12 @@ impl SampleStore {
             .with_context(|| format!("reading stored image {}", p.display()))?
             .to_rgb8())
     }
+
+    /// Loads every frame of a sample in prompt order (history, then the left, front and right
+    /// views), as [`Sample::images`] lists them.
+    pub fn load_images(&self, sample: &Sample) -> Result<Vec<image::RgbImage>> {
+        sample.images().map(|r| self.load_image(r)).collect()
+    }
 }
 
 fn read_samples(path: &Path) -> Result<Vec<Sample>> {

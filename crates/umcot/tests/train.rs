@@ -199,6 +199,25 @@ fn assert_same_losses(a: &Path, b: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Trains `cfg` for `n` iterations as if killed there, then resumes it to the end.
+fn interrupt_and_resume(cfg: &TrainConfig, n: usize) -> Result<umcot::train::TrainReport> {
+    let part = train(
+        cfg,
+        RunOptions {
+            stop_after: Some(n),
+            ..Default::default()
+        },
+    )?;
+    assert_eq!(part.steps, n);
+    train(
+        cfg,
+        RunOptions {
+            resume: true,
+            ..Default::default()
+        },
+    )
+}
+
 #[test]
 fn resume_reproduces_an_uninterrupted_run() -> Result<()> {
     let tmp = tempfile::tempdir()?;
@@ -210,22 +229,9 @@ fn resume_reproduces_an_uninterrupted_run() -> Result<()> {
     assert_eq!(full.steps, 5);
 
     // Interrupted after 3 iterations: the checkpoint is at step 2, metrics hold step 3 too.
-    let cut = config(&store, &tmp.path().join("b"), 5, Alignment::Paper);
-    let part = train(
-        &cut,
-        RunOptions {
-            stop_after: Some(3),
-            ..Default::default()
-        },
-    )?;
-    assert_eq!(part.steps, 3);
-    let again = train(
-        &cut,
-        RunOptions {
-            resume: true,
-            ..Default::default()
-        },
-    )?;
+    let mut cut = straight.clone();
+    cut.train.out = tmp.path().join("b");
+    let again = interrupt_and_resume(&cut, 3)?;
     assert_eq!(again.steps, 5);
 
     assert_eq!(losses(&full.metrics)?.len(), 5);
@@ -259,18 +265,7 @@ fn cot_every_skips_the_cot_branches_between_and_resumes_exactly() -> Result<()> 
     }
     let mut cut = straight.clone();
     cut.train.out = tmp.path().join("b");
-    let stop = |n| RunOptions {
-        stop_after: Some(n),
-        ..Default::default()
-    };
-    train(&cut, stop(3))?;
-    let again = train(
-        &cut,
-        RunOptions {
-            resume: true,
-            ..Default::default()
-        },
-    )?;
+    let again = interrupt_and_resume(&cut, 3)?;
     assert_same_losses(&full.metrics, &again.metrics)?;
     Ok(())
 }
@@ -517,10 +512,7 @@ fn the_policy_decides_as_the_training_forward_predicts() -> Result<()> {
     let mut expected = Vec::new();
     let mut first_logits: Option<[f32; 4]> = None;
     for s in store.samples() {
-        let frames: Vec<RgbImage> = s
-            .images()
-            .map(|r| store.load_image(r))
-            .collect::<Result<_>>()?;
+        let frames = store.load_images(s)?;
         let refs: Vec<&RgbImage> = frames.iter().collect();
         let (_, logits) = nav.first_action_logits(s, &refs, umcot::Mode::NonCot)?;
         first_logits.get_or_insert(logits);
@@ -545,16 +537,10 @@ fn the_policy_decides_as_the_training_forward_predicts() -> Result<()> {
     // one seed make the same calls.
     let s = &store.samples()[0];
     let (history, views) = stored_views(&store, s)?;
-    let first_logits = first_logits.expect("a sample");
-    let max = first_logits
-        .iter()
-        .cloned()
-        .fold(f32::NEG_INFINITY, f32::max);
-    let exp: Vec<f64> = first_logits
-        .iter()
-        .map(|&l| ((l - max) as f64).exp())
+    let probs: Vec<f64> = var::sample::softmax(&first_logits.expect("a sample"))
+        .into_iter()
+        .map(f64::from)
         .collect();
-    let probs: Vec<f64> = exp.iter().map(|e| e / exp.iter().sum::<f64>()).collect();
     let draws = 300;
     let mut counts = [0usize; 4];
     let mut call = |seed: u64| -> Result<Vec<Action>> {
