@@ -36,6 +36,8 @@ enum Command {
     Prepare(cmd::prepare::Args),
     /// The whole pipeline on the embedded simulator: generate, prepare, train, evaluate.
     Quickstart(cmd::quickstart::Args),
+    /// Pretrain the tiny base on perception questions about simulator views (a model that sees).
+    Pretrain(cmd::pretrain::Args),
     /// Train the policy: UM-CoT modes with cross-mode alignment (Algorithm 1), resumable.
     Train(cmd::train::Args),
     /// Table 3 on the embedded benchmark: non-CoT only vs four modes, aligned vs not.
@@ -70,6 +72,7 @@ fn main() {
         Command::Var { cmd } => cmd::var::run(cmd),
         Command::Model { cmd } => cmd::model::run(cmd),
         Command::Prepare(args) => cmd::prepare::run(args),
+        Command::Pretrain(args) => cmd::pretrain::run(args),
         Command::Train(args) => cmd::train::run(args),
         Command::Quickstart(args) => cmd::quickstart::run(args),
     };

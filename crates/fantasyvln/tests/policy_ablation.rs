@@ -54,6 +54,7 @@ fn quickstart_names_a_bad_setting_before_generating_data() {
         ("--temperature", "-1", "--temperature"),
         ("--cot-every", "0", "cot_every"),
         ("--alignment", "best", "best"),
+        ("--base", "/no/such/base", "--base /no/such/base"),
     ] {
         let arg = format!("{flag}={value}");
         let err = common::run_err(&["quickstart", "--out", o, &arg]);

@@ -17,6 +17,7 @@ pub mod grid;
 pub mod house;
 pub mod look;
 pub mod motion;
+pub mod perception;
 pub mod render;
 pub mod scene;
 pub mod taskgen;

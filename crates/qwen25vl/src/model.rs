@@ -53,6 +53,17 @@ impl Qwen25VL {
         Self::from_weights(cfg, &Weights::random(seed, 0.02, dtype, device))
     }
 
+    /// Seeded random weights with the spread `init`.
+    pub fn random_init(
+        cfg: &Config,
+        seed: u64,
+        init: crate::weights::RandomInit,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
+        Self::from_weights(cfg, &Weights::random_init(seed, init, dtype, device))
+    }
+
     /// Builds the model from a weight store.
     pub fn from_weights(cfg: &Config, w: &Weights) -> Result<Self> {
         cfg.validate()?;

@@ -75,11 +75,14 @@ pub fn checkpoint_path(peft_module: &str) -> String {
     }
 }
 
-/// The PEFT `target_modules` value for a config: a regex (full match, as PEFT applies it) over
+/// The PEFT `target_modules` value for a config: `"all-linear"` as such, else a regex (full match, as PEFT applies it) over
 /// the language-model layers in both layouts, or the plain suffix list when the vision tower is
 /// included.
 pub fn target_modules_value(cfg: &LoraConfig) -> Value {
-    if cfg.include_vision {
+    if cfg.target_modules == ["all-linear"] {
+        // PEFT takes this one as a plain string, not a list.
+        json!("all-linear")
+    } else if cfg.include_vision {
         json!(cfg.target_modules)
     } else {
         let alts: Vec<String> = cfg.target_modules.iter().map(|t| regex_escape(t)).collect();

@@ -19,8 +19,19 @@ enum Source {
     },
     Random {
         seed: u64,
-        std: f32,
+        init: RandomInit,
     },
+}
+
+/// The spread of seeded random weights.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RandomInit {
+    /// Every weight matrix with this standard deviation (HF's `initializer_range`, 0.02).
+    Std(f32),
+    /// Standard deviation `1 / sqrt(fan_in)` per matrix (LeCun): keeps activations and
+    /// attention logits of order one in a narrow model, where 0.02 (tuned for widths in the
+    /// thousands) makes every projection shrink its input ~8x and attention uniform.
+    FanIn,
 }
 
 /// A read-only store of model weights addressed by hub key names.
@@ -135,8 +146,13 @@ impl Weights {
 
     /// Seeded random weights (uniform with standard deviation `std`; norm weights 1, biases 0).
     pub fn random(seed: u64, std: f32, dtype: DType, device: &Device) -> Self {
+        Self::random_init(seed, RandomInit::Std(std), dtype, device)
+    }
+
+    /// Seeded random weights with the spread `init` (uniform; norm weights 1, biases 0).
+    pub fn random_init(seed: u64, init: RandomInit, dtype: DType, device: &Device) -> Self {
         Weights {
-            source: Source::Random { seed, std },
+            source: Source::Random { seed, init },
             dtype,
             device: device.clone(),
             vision_prefix: "visual.".into(),
@@ -218,14 +234,21 @@ impl Weights {
                     .with_context(|| format!("loading tensor `{key}`"))?;
                 Ok(t.to_dtype(self.dtype)?)
             }
-            Source::Random { seed, std } => {
+            Source::Random { seed, init } => {
+                let std = match *init {
+                    RandomInit::Std(s) => s,
+                    RandomInit::FanIn => {
+                        let fan_in: usize = shape.iter().skip(1).product();
+                        1.0 / (fan_in.max(1) as f32).sqrt()
+                    }
+                };
                 let n: usize = shape.iter().product();
                 let data: Vec<f32> = if is_norm_weight(hub_key) {
                     vec![1.0; n]
                 } else if hub_key.ends_with(".bias") {
                     vec![0.0; n]
                 } else {
-                    let mut h: u64 = *seed ^ 0x9E37_79B9_7F4A_7C15;
+                    let mut h: u64 = seed ^ 0x9E37_79B9_7F4A_7C15;
                     for b in hub_key.bytes() {
                         h = (h ^ b as u64).wrapping_mul(0x100_0000_01B3);
                     }
@@ -244,5 +267,42 @@ impl Weights {
                 Ok(Tensor::from_vec(data, shape, &self.device)?.to_dtype(self.dtype)?)
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn std_of(t: &Tensor) -> f32 {
+        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        let m = v.iter().sum::<f32>() / v.len() as f32;
+        (v.iter().map(|x| (x - m).powi(2)).sum::<f32>() / v.len() as f32).sqrt()
+    }
+
+    /// `FanIn` gives each matrix the spread `1/sqrt(fan_in)`; `Std` one spread for all; norms
+    /// stay 1 and biases 0 either way, and a seed reproduces its weights.
+    #[test]
+    fn random_weights_have_the_requested_spread() -> Result<()> {
+        let dev = Device::Cpu;
+        let fan = Weights::random_init(3, RandomInit::FanIn, DType::F32, &dev);
+        let q = fan.get("model.layers.0.self_attn.q_proj.weight", &[64, 64])?;
+        let patch = fan.get("visual.patch_embed.proj.weight", &[32, 3, 2, 14, 14])?;
+        assert!((std_of(&q) - 0.125).abs() < 0.01, "{}", std_of(&q));
+        let want = 1.0 / (1176f32).sqrt();
+        assert!(
+            (std_of(&patch) - want).abs() < 0.1 * want,
+            "{}",
+            std_of(&patch)
+        );
+        let fixed = Weights::random(3, 0.02, DType::F32, &dev);
+        let q2 = fixed.get("model.layers.0.self_attn.q_proj.weight", &[64, 64])?;
+        assert!((std_of(&q2) - 0.02).abs() < 0.002);
+        let norm = fan.get("model.layers.0.input_layernorm.weight", &[64])?;
+        assert_eq!(norm.to_vec1::<f32>()?, vec![1.0; 64]);
+        let again = Weights::random_init(3, RandomInit::FanIn, DType::F32, &dev);
+        let q3 = again.get("model.layers.0.self_attn.q_proj.weight", &[64, 64])?;
+        assert_eq!(q.to_vec2::<f32>()?, q3.to_vec2::<f32>()?);
+        Ok(())
     }
 }

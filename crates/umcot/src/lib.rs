@@ -14,6 +14,7 @@ pub mod export;
 pub mod navmodel;
 pub mod policy;
 pub mod prepare;
+pub mod pretrain;
 pub mod progress;
 pub mod prompt;
 pub mod slice;

@@ -19,6 +19,7 @@ use qwen25vl::preprocess::ImageProcessor;
 use qwen25vl::tokenizer::QwenTokenizer;
 use qwen25vl::trainable::Trainable;
 use qwen25vl::vocab::{extend_tokenizer, ExtendedVocab, FantasyTokens};
+use qwen25vl::weights::RandomInit;
 use qwen25vl::{Config, ForwardInput, ForwardMode, Grid, Qwen25VL};
 use serde::{Deserialize, Serialize};
 
@@ -64,6 +65,18 @@ pub struct ModelSpec {
     /// useful frozen features, so it learns them through these adapters. Training then encodes
     /// the frames in the graph of every step instead of once.
     pub lora_vision: bool,
+    /// A domain-pretrained base: the directory `fantasyvln pretrain` writes (`RUN/base`, or the
+    /// shipped `assets/tiny_domain`). Its adapter is merged into the base weights (for `tiny`,
+    /// the random-init weights of the seed it was pretrained on) before the vocabulary is
+    /// extended and fresh LoRA adapters are attached, so fine-tuning starts from a model that
+    /// already sees, as the paper's does from Qwen2.5-VL. A relative path is relative to the
+    /// working directory.
+    pub base_adapter: Option<PathBuf>,
+    /// Spread of the `tiny` preset's random weights: `fan_in` (std `1/sqrt(fan_in)` per matrix,
+    /// the default) or `hf` (std 0.02, transformers' `initializer_range`, under which a 64-wide
+    /// model starts with uniform attention that LoRA hardly leaves; the setting of the runs
+    /// before 2026-12-17).
+    pub init: String,
 }
 
 fn default_dtype() -> String {
@@ -84,6 +97,8 @@ struct PartialModelSpec {
     dtype: Option<String>,
     new_rows_noise: Option<f64>,
     lora_vision: Option<bool>,
+    base_adapter: Option<PathBuf>,
+    init: Option<String>,
 }
 
 impl TryFrom<PartialModelSpec> for ModelSpec {
@@ -105,6 +120,8 @@ impl TryFrom<PartialModelSpec> for ModelSpec {
             dtype: p.dtype.unwrap_or(base.dtype),
             new_rows_noise: p.new_rows_noise.unwrap_or(base.new_rows_noise),
             lora_vision: p.lora_vision.unwrap_or(base.lora_vision),
+            base_adapter: p.base_adapter,
+            init: p.init.unwrap_or(base.init),
         })
     }
 }
@@ -123,6 +140,8 @@ impl ModelSpec {
             dtype: default_dtype(),
             new_rows_noise: 0.02,
             lora_vision: false,
+            base_adapter: None,
+            init: "fan_in".into(),
         }
     }
 
@@ -139,15 +158,22 @@ impl ModelSpec {
         }
     }
 
-    /// The LoRA configuration: all linear layers of the language model (and of the vision
-    /// tower with `lora_vision`).
+    /// The LoRA configuration: all linear layers of the language model (and, with
+    /// `lora_vision`, every linear layer of the vision tower: patch embedding, attention,
+    /// MLPs, merger, i.e. PEFT's `all-linear`).
     pub fn lora(&self) -> LoraConfig {
+        let base = LoraConfig::default();
         LoraConfig {
             r: self.lora_r,
             alpha: self.lora_alpha,
             dropout: self.lora_dropout,
             include_vision: self.lora_vision,
-            ..LoraConfig::default()
+            target_modules: if self.lora_vision {
+                vec!["all-linear".into()]
+            } else {
+                base.target_modules.clone()
+            },
+            ..base
         }
     }
 
@@ -198,7 +224,20 @@ fn base_model(
             v["vision_start_token_id"] = sp.vision_start.into();
             v["vision_end_token_id"] = sp.vision_end.into();
             let cfg = Config::from_value(&v).context("the built-in tiny config")?;
-            let model = Qwen25VL::random(&cfg, spec.seed, dtype, device)?;
+            // A domain base was pretrained from the random weights of its own seed and init.
+            let (seed, init) = match &spec.base_adapter {
+                Some(dir) => {
+                    let base = base_spec(dir, spec)?;
+                    (base.seed, base.init)
+                }
+                None => (spec.seed, spec.init.clone()),
+            };
+            let init = match init.as_str() {
+                "fan_in" => RandomInit::FanIn,
+                "hf" => RandomInit::Std(0.02),
+                other => bail!("model init {other:?} is not one of fan_in, hf"),
+            };
+            let model = Qwen25VL::random_init(&cfg, seed, init, dtype, device)?;
             (model, tok, ImageProcessor::default())
         }
         "dir" => {
@@ -218,6 +257,10 @@ fn base_model(
         }
         other => bail!("model preset {other:?} is not one of tiny, dir"),
     };
+    let mut model = model;
+    if let Some(dir) = &spec.base_adapter {
+        merge_base_adapter(&mut model, dir)?;
+    }
     let factor = processor.patch_size * processor.merge_size;
     if spec.image_side < factor || !spec.image_side.is_multiple_of(factor) {
         bail!(
@@ -228,6 +271,70 @@ fn base_model(
     processor.max_pixels = spec.image_side * spec.image_side;
     processor.min_pixels = processor.min_pixels.min(processor.max_pixels);
     Ok((model, tokenizer, processor))
+}
+
+/// The spec a domain base was pretrained with; its preset must be `spec`'s.
+fn base_spec(dir: &Path, spec: &ModelSpec) -> Result<ModelSpec> {
+    let path = dir.join(SPEC_FILE);
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "model.base_adapter: reading {} (a `fantasyvln pretrain` output directory)",
+            path.display()
+        )
+    })?;
+    let base: ModelSpec =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    if base.preset != spec.preset {
+        bail!(
+            "model.base_adapter {} was pretrained on preset {:?}, not {:?}",
+            dir.display(),
+            base.preset,
+            spec.preset
+        );
+    }
+    if base.base_adapter.is_some() {
+        bail!(
+            "model.base_adapter {}: a base built on another base is not supported",
+            dir.display()
+        );
+    }
+    if base.image_side != spec.image_side {
+        tracing::warn!(
+            "model.base_adapter {} was pretrained on {}-pixel views, this model uses {}",
+            dir.display(),
+            base.image_side,
+            spec.image_side
+        );
+    }
+    Ok(base)
+}
+
+/// Folds the domain base in `dir` into `model`: its LoRA factors are merged into the weights
+/// and its trained `lm_head` rows (PEFT trainable tokens covering the base vocabulary, see
+/// [`crate::pretrain`]) replace the base rows. Its rows for the FantasyVLN tokens are not used:
+/// the vocabulary is extended afresh.
+fn merge_base_adapter(model: &mut Qwen25VL, dir: &Path) -> Result<()> {
+    let what = || format!("model.base_adapter {}", dir.display());
+    let adapter = read_adapter(dir, model.device()).with_context(what)?;
+    adapter.apply(model.linears_mut()).with_context(what)?;
+    for (_, layer) in model.linears_mut() {
+        layer.take_adapter(true)?;
+    }
+    let head = model.lm_head().weight.clone();
+    let n_vocab = head.dim(0)?;
+    if let Some(rows) = adapter.token_rows("lm_head", &head).with_context(what)? {
+        if rows.n_base() < n_vocab {
+            let w = rows.weight()?;
+            if w.dim(0)? < n_vocab {
+                bail!(
+                    "{}: its lm_head rows end before the vocabulary's {n_vocab}",
+                    what()
+                );
+            }
+            model.lm_head_mut().weight = w.narrow(0, 0, n_vocab)?.contiguous()?;
+        }
+    }
+    Ok(())
 }
 
 /// Vocabulary of the `tiny` preset's tokenizer (before the FantasyVLN extension).

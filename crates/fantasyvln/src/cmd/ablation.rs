@@ -14,7 +14,8 @@ use umcot::train::plots::read_metrics;
 use umcot::train::{train, Alignment, RunOptions};
 
 use super::quickstart::{
-    eval_agent, metric_table, policy_options, quickstart_config, DataPlan, Policy, DOMAIN_VQVAE,
+    base_adapter, eval_agent, metric_table, policy_options, quickstart_config, DataPlan, Policy,
+    DOMAIN_VQVAE,
 };
 
 /// Arguments of `fantasyvln ablation`.
@@ -53,6 +54,10 @@ pub struct Args {
     /// Decoding temperature of the trained policies (0: arg-max).
     #[arg(long, default_value_t = 0.0)]
     temperature: f64,
+    /// The base every variant is fine-tuned from: `none` (random init) or a `fantasyvln
+    /// pretrain` output (`P/base`).
+    #[arg(long, default_value = "none")]
+    base: String,
 }
 
 /// One row of the ablation: which modes, which coupling.
@@ -116,6 +121,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         vqvae: &args.vqvae,
     };
     let options = policy_options(args.temperature, args.seed)?;
+    let base = base_adapter(&args.base)?;
     let data = args.out.join("data");
     let samples = args.out.join("samples");
     plan.ensure(&data, &samples, true, &say)?;
@@ -145,6 +151,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             &args.out.join(format!("run_{}", v.name)),
             args.steps,
             v.alignment,
+            base.clone(),
         );
         cfg.data.modes = v.modes.iter().map(|m| m.to_string()).collect();
         cfg.train.cot_every = args.cot_every;

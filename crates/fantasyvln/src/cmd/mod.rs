@@ -7,6 +7,7 @@ pub mod metrics;
 pub mod model;
 pub mod policy;
 pub mod prepare;
+pub mod pretrain;
 pub mod quickstart;
 pub mod sim;
 pub mod train;

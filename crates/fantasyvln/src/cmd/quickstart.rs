@@ -1,5 +1,5 @@
 //! `fantasyvln quickstart`: the whole pipeline on the embedded simulator in one command —
-//! generate a small-house dataset, prepare UM-CoT samples (template annotator, the shipped domain
+//! generate an arena dataset (40 one-room houses x 4 tasks), prepare UM-CoT samples (template annotator, the shipped domain
 //! VAR tokenizer), train the `tiny` preset with cross-mode alignment, and evaluate `random`,
 //! `forward`, `oracle` and the trained policy on the test split.
 
@@ -24,6 +24,22 @@ pub const DOMAIN_VQVAE: &str = concat!(
     "/../../assets/var_domain/vqvae.safetensors"
 );
 
+/// The `--base` value: `none` (the random-init tiny model) or a `fantasyvln pretrain` output
+/// directory (its `base/`, or one of its checkpoints' `model/`).
+pub fn base_adapter(value: &str) -> anyhow::Result<Option<PathBuf>> {
+    if value == "none" {
+        return Ok(None);
+    }
+    let dir = PathBuf::from(value);
+    if !dir.join(umcot::navmodel::SPEC_FILE).exists() {
+        anyhow::bail!(
+            "--base {value}: not a `fantasyvln pretrain` base directory (no {})",
+            umcot::navmodel::SPEC_FILE
+        );
+    }
+    Ok(Some(dir))
+}
+
 /// Arguments of `fantasyvln quickstart`.
 #[derive(clap::Args)]
 pub struct Args {
@@ -34,20 +50,20 @@ pub struct Args {
     #[arg(long)]
     json: bool,
     /// Scenes of the generated dataset (70/10/20 train/val/test by scene id).
-    #[arg(long, default_value_t = 6)]
+    #[arg(long, default_value_t = 40)]
     scenes: usize,
     /// Tasks per scene.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 4)]
     tasks_per_scene: usize,
     /// Dataset seed.
     #[arg(long, default_value_t = 7)]
     seed: u64,
     /// House preset of the generated dataset: small (3-5 rooms), arena (one room, six distinct
     /// pieces of furniture), studio (3 rooms, large targets) or default.
-    #[arg(long, default_value = "small")]
+    #[arg(long, default_value = "arena")]
     preset: String,
     /// Training iterations.
-    #[arg(long, default_value_t = 120)]
+    #[arg(long, default_value_t = 1000)]
     steps: usize,
     /// The VAR tokenizer for the V-CoT tokens.
     #[arg(long, default_value = DOMAIN_VQVAE)]
@@ -56,12 +72,17 @@ pub struct Args {
     #[arg(long, default_value = "paper")]
     alignment: String,
     /// The CoT branches train on every k-th iteration, the non-CoT step alone in between
-    /// (1: the paper's Algorithm 1 on every iteration).
-    #[arg(long, default_value_t = 1)]
+    /// (1: the paper's Algorithm 1 on every iteration; a CoT iteration costs about ten non-CoT
+    /// ones on a CPU, so the default buys the inference-time branch its 1000 updates).
+    #[arg(long, default_value_t = 50)]
     cot_every: usize,
     /// Decoding temperature of the trained policy (0: arg-max).
     #[arg(long, default_value_t = 0.0)]
     temperature: f64,
+    /// The base the policy is fine-tuned from: `none` (the random-init tiny model) or a
+    /// `fantasyvln pretrain` output (`P/base`).
+    #[arg(long, default_value = "none")]
+    base: String,
 }
 
 /// Parses an alignment name (`paper`, `mean`, `none`).
@@ -99,6 +120,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         &args.out.join("run"),
         args.steps,
         alignment(&args.alignment)?,
+        base_adapter(&args.base)?,
     );
     cfg.train.cot_every = args.cot_every;
     cfg.validate()?;
@@ -307,16 +329,19 @@ pub fn metric_table<S: AsRef<str>>(rows: &[(S, lhvln::BucketMetrics, f64)]) -> S
     out
 }
 
-/// The quickstart's training config: the `tiny` preset on 56-pixel views, all four modes.
+/// The quickstart's training config: the `tiny` preset on 56-pixel views (from the domain base
+/// `base`, or random init), all four modes.
 pub fn quickstart_config(
     samples: &Path,
     out: &Path,
     steps: usize,
     alignment: Alignment,
+    base: Option<PathBuf>,
 ) -> TrainConfig {
     TrainConfig {
         model: ModelSpec {
             image_side: 56,
+            base_adapter: base,
             ..ModelSpec::tiny(0)
         },
         data: DataConfig {
@@ -329,7 +354,7 @@ pub fn quickstart_config(
         train: TrainSettings {
             out: out.to_path_buf(),
             steps,
-            batch_size: 4,
+            batch_size: 8,
             grad_accum: 1,
             lr: 2e-3,
             weight_decay: 0.1,
@@ -338,7 +363,7 @@ pub fn quickstart_config(
             alignment,
             cot_every: 1,
             seed: 0,
-            checkpoint_every: 50,
+            checkpoint_every: 100,
             keep_checkpoints: 2,
             device: "cpu".into(),
         },

@@ -103,7 +103,7 @@ pub struct TrainSettings {
 }
 
 /// The device a `train.device` value names.
-fn device(name: &str) -> Result<Device> {
+pub(crate) fn device(name: &str) -> Result<Device> {
     match name {
         "cpu" => Ok(Device::Cpu),
         _ => {
@@ -312,12 +312,7 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
     let latest = if resume { ckpts.latest()? } else { None };
     let (mut nav, mut state, opt_state) = match &latest {
         Some(dir) => {
-            let nav = NavModel::load(&dir.join("model"), &device)?;
-            let st: RunState =
-                serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)
-                    .with_context(|| format!("{}/state.json", dir.display()))?;
-            let tensors =
-                candle_core::safetensors::load(dir.join("optimizer.safetensors"), &device)?;
+            let (nav, st, tensors) = load_checkpoint(dir, &device)?;
             (nav, st, Some(tensors))
         }
         None => {
@@ -352,13 +347,7 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
         },
     )?;
     if let Some(t) = opt_state {
-        let steps = t
-            .get("__steps")
-            .context("optimizer.safetensors lacks __steps")?
-            .to_vec1::<i64>()?[0] as usize;
-        let moments: BTreeMap<String, Tensor> =
-            t.into_iter().filter(|(k, _)| k != "__steps").collect();
-        opt.load_state(&moments, steps)?;
+        restore_optimizer(&mut opt, t)?;
     }
     truncate_metrics(&metrics_path, state.step)?;
 
@@ -456,7 +445,12 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
 }
 
 /// A bar of `len` steps with `template`, or a hidden one.
-fn progress_bar(show: bool, len: usize, prefix: &'static str, template: &str) -> ProgressBar {
+pub(crate) fn progress_bar(
+    show: bool,
+    len: usize,
+    prefix: &'static str,
+    template: &str,
+) -> ProgressBar {
     let bar = if show {
         ProgressBar::new(len as u64)
     } else {
@@ -470,13 +464,13 @@ fn progress_bar(show: bool, len: usize, prefix: &'static str, template: &str) ->
 }
 
 /// The seeded stream of sample indices: epoch `e` is a permutation seeded by `(seed, e)`.
-struct EpochOrder {
-    n: usize,
-    seed: u64,
+pub(crate) struct EpochOrder {
+    pub(crate) n: usize,
+    pub(crate) seed: u64,
 }
 
 impl EpochOrder {
-    fn at(&self, k: usize) -> usize {
+    pub(crate) fn at(&self, k: usize) -> usize {
         let (epoch, i) = (k / self.n, k % self.n);
         let mut perm: Vec<usize> = (0..self.n).collect();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
@@ -500,7 +494,29 @@ fn record(stats: &IterationStats, step: usize, lr: f64, samples_per_s: f64) -> S
     }
 }
 
-fn save_checkpoint(
+/// A checkpoint's model, run state and optimizer tensors (see [`save_checkpoint`]).
+pub(crate) fn load_checkpoint(
+    dir: &Path,
+    device: &Device,
+) -> Result<(NavModel, RunState, HashMap<String, Tensor>)> {
+    let nav = NavModel::load(&dir.join("model"), device)?;
+    let st: RunState = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)
+        .with_context(|| format!("{}/state.json", dir.display()))?;
+    let tensors = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)?;
+    Ok((nav, st, tensors))
+}
+
+/// Loads the moments and step count [`save_checkpoint`] wrote into `opt`.
+pub(crate) fn restore_optimizer(opt: &mut AdamW, t: HashMap<String, Tensor>) -> Result<()> {
+    let steps = t
+        .get("__steps")
+        .context("optimizer.safetensors lacks __steps")?
+        .to_vec1::<i64>()?[0] as usize;
+    let moments: BTreeMap<String, Tensor> = t.into_iter().filter(|(k, _)| k != "__steps").collect();
+    opt.load_state(&moments, steps)
+}
+
+pub(crate) fn save_checkpoint(
     ckpts: &CheckpointDir,
     nav: &mut NavModel,
     opt: &AdamW,
@@ -524,8 +540,14 @@ fn save_checkpoint(
     Ok(())
 }
 
+/// The `step` field of a metrics line (trainer or pretraining).
+#[derive(Deserialize)]
+struct StepOnly {
+    step: usize,
+}
+
 /// Drops metric lines of steps after `step` (written after the checkpoint a resume starts from).
-fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
+pub(crate) fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
     if !path.exists() {
         return Ok(());
     }
@@ -533,7 +555,7 @@ fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
     let kept: Vec<&str> = text
         .lines()
         .filter(|l| {
-            serde_json::from_str::<StepRecord>(l)
+            serde_json::from_str::<StepOnly>(l)
                 .map(|r| r.step <= step)
                 .unwrap_or(false)
         })

@@ -1,0 +1,694 @@
+//! `fantasyvln pretrain`: domain pretraining of the `tiny` base, so that navigation fine-tuning
+//! starts from a model that already sees, as the paper's starts from Qwen2.5-VL.
+//!
+//! The data are perception questions about rendered views of simulator houses
+//! ([`housesim::perception`]), never navigation: "What do you see?" (each view's objects with
+//! their distance) and "Where is the bed?" (the view that shows it most and how far, or that
+//! none does). The houses come from their own seed namespace, not from any `sim gen` dataset.
+//! LoRA covers every linear layer of the language model and of the vision tower, and the
+//! `lm_head` rows are trained in full; the result (`OUT/base`, the PEFT layout with the head
+//! rows as trainable tokens) is what [`ModelSpec::base_adapter`] merges into the random-init
+//! weights it was trained from. The run is resumable like `fantasyvln train` (atomic
+//! checkpoints, `--resume`, `metrics.jsonl`).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{ensure, Context, Result};
+use candle_core::{Device, Tensor};
+use housesim::perception::{perception_samples, PerceptionPlan, PerceptionSample};
+use housesim::Preset;
+use image::RgbImage;
+use qwen25vl::vocab::TokenRows;
+use qwen25vl::Grid;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::navmodel::{build_batch, ModelSpec, NavModel, SeqInput};
+use crate::train::checkpoint::{write_atomic, CheckpointDir};
+use crate::train::loss::masked_ce;
+use crate::train::optim::{AdamW, AdamWConfig, CosineSchedule, Grads};
+use crate::train::trainer::{
+    device, load_checkpoint, progress_bar, restore_optimizer, save_checkpoint, truncate_metrics,
+    EpochOrder, RunOptions, RunState,
+};
+
+/// The question prefix: the navigation prompt's own line for the three current views, so the
+/// routing learnt here is the one fine-tuning needs.
+pub const VIEWS_LINE: &str =
+    "# Your current observations are left side: <image>, front side: <image>, right side: <image>";
+
+/// The three view names, in [`PerceptionSample::views`] order.
+const SIDES: [&str; 3] = ["left", "front", "right"];
+
+/// Everything a pretraining run depends on (written to `OUT/pretrain.json`; a resume must match).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PretrainConfig {
+    /// The network (`tiny`; `lora_vision` on, no `base_adapter`).
+    pub model: ModelSpec,
+    /// House preset of the perception houses.
+    pub preset: String,
+    /// Training houses.
+    pub houses: usize,
+    /// Held-out houses (another seed), scored at the end.
+    pub heldout_houses: usize,
+    /// Poses per house.
+    pub poses_per_house: usize,
+    /// Rendered view side (pixels) before the processor's resize to `model.image_side`.
+    pub view_size: u32,
+    /// Seed of the houses, poses, questions and data order.
+    pub seed: u64,
+    /// Iterations.
+    pub steps: usize,
+    /// Questions per iteration.
+    pub batch_size: usize,
+    /// Peak learning rate (cosine schedule with warmup).
+    pub lr: f64,
+    /// Warmup share of the steps.
+    pub warmup_ratio: f64,
+    /// AdamW weight decay.
+    pub weight_decay: f64,
+    /// Global gradient-norm clip (0 disables).
+    pub max_grad_norm: f64,
+    /// Steps between checkpoints (0: only at the end).
+    pub checkpoint_every: usize,
+    /// `cpu` or `cuda[:N]`.
+    pub device: String,
+}
+
+impl Default for PretrainConfig {
+    fn default() -> Self {
+        PretrainConfig {
+            model: ModelSpec {
+                lora_vision: true,
+                ..ModelSpec::tiny(0)
+            },
+            preset: "arena".into(),
+            houses: 200,
+            heldout_houses: 20,
+            poses_per_house: 24,
+            view_size: 112,
+            seed: 0,
+            steps: 3000,
+            batch_size: 16,
+            lr: 2e-3,
+            warmup_ratio: 0.05,
+            weight_decay: 0.0,
+            max_grad_norm: 1.0,
+            checkpoint_every: 250,
+            device: "cpu".into(),
+        }
+    }
+}
+
+impl PretrainConfig {
+    /// Checks the values.
+    pub fn validate(&self) -> Result<()> {
+        self.preset().context("preset")?;
+        ensure!(
+            self.model.preset == "tiny",
+            "pretraining is for the tiny preset (model.preset {:?})",
+            self.model.preset
+        );
+        ensure!(
+            self.model.base_adapter.is_none(),
+            "pretraining starts from the random-init base: drop model.base_adapter"
+        );
+        ensure!(
+            self.model.lora_vision,
+            "pretraining trains the vision tower: set model.lora_vision"
+        );
+        ensure!(self.houses > 0, "houses must be > 0");
+        ensure!(self.poses_per_house > 0, "poses_per_house must be > 0");
+        ensure!(self.steps > 0, "steps must be > 0");
+        ensure!(self.batch_size > 0, "batch_size must be > 0");
+        ensure!(
+            self.lr > 0.0 && self.lr.is_finite(),
+            "lr must be > 0, got {}",
+            self.lr
+        );
+        ensure!(
+            (0.0..1.0).contains(&self.warmup_ratio),
+            "warmup_ratio must be in [0, 1)"
+        );
+        ensure!(self.view_size >= 28, "view_size must be >= 28");
+        Ok(())
+    }
+
+    fn preset(&self) -> Result<Preset> {
+        self.preset.parse()
+    }
+
+    fn plan(&self, heldout: bool) -> Result<PerceptionPlan> {
+        Ok(PerceptionPlan {
+            preset: self.preset()?,
+            // Held-out houses: a seed no training run of this config uses.
+            seed: if heldout {
+                self.seed ^ 0x6865_6c64_6f75_7400
+            } else {
+                self.seed
+            },
+            houses: if heldout {
+                self.heldout_houses
+            } else {
+                self.houses
+            },
+            poses_per_house: self.poses_per_house,
+            size: self.view_size,
+            ..PerceptionPlan::default()
+        })
+    }
+}
+
+/// Which question a [`Question`] asks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Kind {
+    /// "What do you see?"
+    Describe,
+    /// "Where is the X?"
+    Locate,
+}
+
+/// One question about a sample's views with its reference answer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Question {
+    /// Which kind.
+    pub kind: Kind,
+    /// The user text (with the three `<image>` placeholders).
+    pub prompt: String,
+    /// The answer.
+    pub answer: String,
+}
+
+/// A distance to the nearest half metre, as written in answers (`1.5 m`).
+fn metres(d: f32) -> String {
+    format!("{:.1} m", (d * 2.0).round() / 2.0)
+}
+
+/// The two questions of a sample: a description, and where one category is (half the time one
+/// the views show, otherwise any of `categories`).
+pub fn questions(
+    s: &PerceptionSample,
+    categories: &[String],
+    rng: &mut ChaCha8Rng,
+) -> [Question; 2] {
+    let describe = SIDES
+        .iter()
+        .zip(&s.seen)
+        .map(|(side, seen)| {
+            let what = if seen.is_empty() {
+                "nothing".to_string()
+            } else {
+                seen.iter()
+                    .map(|o| format!("{} {}", o.category, metres(o.distance)))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            format!("{side}: {what}.")
+        })
+        .collect::<Vec<_>>()
+        .join(" ");
+    let visible: Vec<&str> = s
+        .seen
+        .iter()
+        .flatten()
+        .map(|o| o.category.as_str())
+        .collect();
+    let target = if !visible.is_empty() && (categories.is_empty() || rng.random_bool(0.5)) {
+        visible[rng.random_range(0..visible.len())].to_string()
+    } else if categories.is_empty() {
+        String::new()
+    } else {
+        categories[rng.random_range(0..categories.len())].clone()
+    };
+    // The view that shows the target most (the nearest distance over views).
+    let best = (0..3)
+        .filter_map(|k| {
+            s.seen[k]
+                .iter()
+                .find(|o| o.category == target)
+                .map(|o| (k, o.pixels))
+        })
+        .max_by_key(|&(_, px)| px);
+    let locate = match best {
+        Some((k, _)) => {
+            let d = s
+                .seen
+                .iter()
+                .flatten()
+                .filter(|o| o.category == target)
+                .map(|o| o.distance)
+                .fold(f32::INFINITY, f32::min);
+            format!("{}, {}.", SIDES[k], metres(d))
+        }
+        None => "not in view.".to_string(),
+    };
+    [
+        Question {
+            kind: Kind::Describe,
+            prompt: format!("{VIEWS_LINE}\nWhat do you see?"),
+            answer: describe,
+        },
+        Question {
+            kind: Kind::Locate,
+            prompt: format!("{VIEWS_LINE}\nWhere is the {target}?"),
+            answer: locate,
+        },
+    ]
+}
+
+/// One encoded question: which sample's views, ids, the rows that carry loss and their targets.
+struct Item {
+    sample: usize,
+    kind: Kind,
+    ids: Vec<u32>,
+    rows: Vec<usize>,
+    targets: Vec<u32>,
+}
+
+/// The samples of a plan and their questions, encoded.
+struct QaSet {
+    samples: Vec<PerceptionSample>,
+    items: Vec<Item>,
+    grids: Vec<Grid>,
+}
+
+fn qa_set(nav: &NavModel, plan: &PerceptionPlan, seed: u64) -> Result<QaSet> {
+    let samples = perception_samples(plan);
+    ensure!(
+        !samples.is_empty(),
+        "the plan drew no samples (houses {}, poses {})",
+        plan.houses,
+        plan.poses_per_house
+    );
+    // Every view has the same size, hence the same grid.
+    let (h, w) = nav
+        .processor
+        .smart_resize(plan.size as usize, plan.size as usize)?;
+    let p = nav.processor.patch_size;
+    let grids = vec![[1, h / p, w / p]; 3];
+    let mut categories: Vec<String> = samples
+        .iter()
+        .flat_map(|s| s.seen.iter().flatten().map(|o| o.category.clone()))
+        .collect();
+    categories.sort();
+    categories.dedup();
+    let mut items = Vec::with_capacity(2 * samples.len());
+    for (i, s) in samples.iter().enumerate() {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (i as u64).wrapping_mul(0x9E37_79B9));
+        for q in questions(s, &categories, &mut rng) {
+            let enc = nav.encode(&q.prompt, &grids, Some(&q.answer))?;
+            let (mut rows, mut targets) = (Vec::new(), Vec::new());
+            for t in 0..enc.input_ids.len().saturating_sub(1) {
+                if enc.answer_mask[t + 1] {
+                    rows.push(t);
+                    targets.push(enc.input_ids[t + 1]);
+                }
+            }
+            items.push(Item {
+                sample: i,
+                kind: q.kind,
+                ids: enc.input_ids,
+                rows,
+                targets,
+            });
+        }
+    }
+    Ok(QaSet {
+        samples,
+        items,
+        grids,
+    })
+}
+
+/// Loss, token accuracy and answer accuracy (every answer token right) of a batch of items.
+struct BatchScore {
+    loss: Tensor,
+    correct_tokens: usize,
+    tokens: usize,
+    exact: Vec<bool>,
+    first_right: Vec<bool>,
+}
+
+fn score_batch(
+    nav: &mut NavModel,
+    set: &QaSet,
+    picks: &[usize],
+    grad: bool,
+    device: &Device,
+) -> Result<BatchScore> {
+    let mut pixels = Vec::with_capacity(picks.len());
+    for &k in picks {
+        let views: Vec<RgbImage> = set.samples[set.items[k].sample].views.to_vec();
+        let (px, _) = nav.processor.preprocess_batch(&views, device)?;
+        pixels.push(px);
+    }
+    let inputs: Vec<SeqInput> = picks
+        .iter()
+        .zip(&pixels)
+        .map(|(&k, px)| SeqInput {
+            ids: &set.items[k].ids,
+            grids: &set.grids,
+            image_embeds: None,
+            pixels: Some(px),
+            rows: &set.items[k].rows,
+        })
+        .collect();
+    let batch = build_batch(nav, &inputs)?;
+    let logits = nav.gathered_logits(&batch, grad)?;
+    let targets: Vec<u32> = picks
+        .iter()
+        .flat_map(|&k| set.items[k].targets.iter().copied())
+        .collect();
+    let n = targets.len();
+    let pred: Vec<u32> = logits.argmax(1)?.to_vec1()?;
+    let mut exact = Vec::with_capacity(picks.len());
+    let mut first_right = Vec::with_capacity(picks.len());
+    let mut off = 0;
+    for &k in picks {
+        let m = set.items[k].targets.len();
+        exact.push(pred[off..off + m] == targets[off..off + m]);
+        first_right.push(m > 0 && pred[off] == targets[off]);
+        off += m;
+    }
+    let ce = masked_ce(
+        &logits.unsqueeze(0)?,
+        &Tensor::from_vec(targets, (1, n), device)?,
+        &Tensor::ones((1, n), candle_core::DType::F32, device)?,
+    )?;
+    Ok(BatchScore {
+        loss: ce.loss,
+        correct_tokens: ce.correct,
+        tokens: ce.count,
+        exact,
+        first_right,
+    })
+}
+
+/// One line of the pretraining `metrics.jsonl`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PretrainRecord {
+    /// Iteration (1-based).
+    pub step: usize,
+    /// Learning rate.
+    pub lr: f64,
+    /// Mean answer-token cross-entropy.
+    pub loss: f64,
+    /// Answer-token accuracy (teacher forced).
+    pub token_acc: f64,
+    /// Pre-clip gradient norm.
+    pub grad_norm: f64,
+    /// Questions per second.
+    pub samples_per_s: f64,
+}
+
+/// Teacher-forced scores on the held-out houses (`OUT/heldout.json`).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct HeldoutScore {
+    /// Questions scored.
+    pub questions: usize,
+    /// Mean answer-token cross-entropy.
+    pub loss: f64,
+    /// Answer-token accuracy.
+    pub token_acc: f64,
+    /// Share of "where is" answers with every token right.
+    pub locate_exact: f64,
+    /// Share of "where is" answers whose first token (the view, or "not") is right.
+    pub locate_side: f64,
+    /// The share of [`HeldoutScore::locate_side`] answering with the most frequent first token
+    /// of the held-out answers (the majority baseline).
+    pub locate_side_majority: f64,
+    /// Share of descriptions with every token right.
+    pub describe_exact: f64,
+}
+
+/// What a finished run reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct PretrainReport {
+    /// Iterations done.
+    pub steps: usize,
+    /// Loss of the first iteration.
+    pub initial_loss: f64,
+    /// Loss of the last iteration.
+    pub final_loss: f64,
+    /// The base directory (`OUT/base`) to name in `model.base_adapter`.
+    pub base_dir: PathBuf,
+    /// Held-out scores (when `heldout_houses > 0`).
+    pub heldout: Option<HeldoutScore>,
+}
+
+/// The config file of a run directory.
+const CONFIG_FILE: &str = "pretrain.json";
+
+/// Runs (or, with `run.resume`, continues) a pretraining run under `out`.
+pub fn pretrain(cfg: &PretrainConfig, out: &Path, run: RunOptions) -> Result<PretrainReport> {
+    cfg.validate()?;
+    let device = device(&cfg.device)?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let cfg_path = out.join(CONFIG_FILE);
+    let ckpts = CheckpointDir::new(out.join("checkpoints"));
+    let latest = if run.resume { ckpts.latest()? } else { None };
+    if latest.is_some() {
+        let text = std::fs::read_to_string(&cfg_path)
+            .with_context(|| format!("reading {}", cfg_path.display()))?;
+        let before: PretrainConfig = serde_json::from_str(&text)
+            .with_context(|| format!("parsing {}", cfg_path.display()))?;
+        ensure!(
+            before == *cfg,
+            "{} holds a run with other settings than these: choose another --out",
+            out.display()
+        );
+    } else if ckpts.latest()?.is_some() {
+        anyhow::bail!(
+            "{} already holds checkpoints: pass --resume to continue, or choose another --out",
+            out.display()
+        );
+    }
+    write_atomic(&cfg_path, serde_json::to_string_pretty(cfg)?.as_bytes())?;
+
+    let (mut nav, mut state, opt_state) = match &latest {
+        Some(dir) => {
+            let (nav, st, t) = load_checkpoint(dir, &device)?;
+            (nav, st, Some(t))
+        }
+        None => (
+            NavModel::new(&cfg.model, &device)?,
+            RunState {
+                step: 0,
+                cursor: 0,
+                initial_loss: None,
+                last_loss: None,
+            },
+            None,
+        ),
+    };
+    // A random-init `lm_head` bounds the logits (rows of norm ~0.16 against a normed hidden
+    // state: |logit| < 1.3), so the answer words could never become likely: all its rows but the
+    // first are trained, saved as PEFT trainable tokens. The new FantasyVLN input rows are not
+    // part of the base (fine-tuning extends the vocabulary afresh) and stay frozen.
+    if latest.is_none() {
+        if let Some(head) = nav.vocab.lm_head.as_mut() {
+            *head = TokenRows::split(&head.weight()?, 1)?;
+        }
+    }
+    let params: Vec<_> = nav
+        .trainable()
+        .into_iter()
+        .filter(|(name, _)| name != "model.embed_tokens.new_rows")
+        .collect();
+    let mut opt = AdamW::new(
+        params,
+        AdamWConfig {
+            lr: cfg.lr,
+            weight_decay: cfg.weight_decay,
+            ..AdamWConfig::default()
+        },
+    )?;
+    if let Some(t) = opt_state {
+        restore_optimizer(&mut opt, t)?;
+    }
+    let metrics_path = out.join("metrics.jsonl");
+    truncate_metrics(&metrics_path, state.step)?;
+
+    let set = qa_set(&nav, &cfg.plan(false)?, cfg.seed)?;
+    let order = EpochOrder {
+        n: set.items.len(),
+        seed: cfg.seed,
+    };
+    let sched = CosineSchedule::with_ratio(cfg.steps, cfg.warmup_ratio);
+    let bar = progress_bar(
+        run.progress,
+        cfg.steps,
+        "pretrain",
+        "{prefix} [{bar:30}] {pos}/{len} {msg} ETA {eta}",
+    );
+    bar.set_position(state.step as u64);
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .with_context(|| format!("opening {}", metrics_path.display()))?;
+    let stop_at = run
+        .stop_after
+        .map(|n| (state.step + n).min(cfg.steps))
+        .unwrap_or(cfg.steps);
+    while state.step < stop_at {
+        let t0 = Instant::now();
+        let picks: Vec<usize> = (0..cfg.batch_size)
+            .map(|k| order.at(state.cursor + k))
+            .collect();
+        let score = score_batch(&mut nav, &set, &picks, true, &device)?;
+        let loss = score.loss.to_scalar::<f32>()? as f64;
+        let mut grads = Grads::new();
+        opt.accumulate(&mut grads, &score.loss.backward()?)?;
+        let lr = cfg.lr * sched.factor(state.step);
+        let grad_norm = opt.clipped_step(&grads, lr, cfg.max_grad_norm, 1)?;
+        state.step += 1;
+        state.cursor += cfg.batch_size;
+        state.initial_loss.get_or_insert(loss);
+        state.last_loss = Some(loss);
+        let rec = PretrainRecord {
+            step: state.step,
+            lr,
+            loss,
+            token_acc: score.correct_tokens as f64 / score.tokens.max(1) as f64,
+            grad_norm,
+            samples_per_s: cfg.batch_size as f64 / t0.elapsed().as_secs_f64(),
+        };
+        writeln!(metrics, "{}", serde_json::to_string(&rec)?)?;
+        bar.set_message(format!("loss {loss:.3} acc {:.2}", rec.token_acc));
+        bar.inc(1);
+        if (cfg.checkpoint_every > 0 && state.step.is_multiple_of(cfg.checkpoint_every))
+            || state.step == cfg.steps
+        {
+            metrics.sync_all()?;
+            save_checkpoint(&ckpts, &mut nav, &opt, &state, 2)?;
+        }
+    }
+    bar.finish_and_clear();
+    let base_dir = out.join("base");
+    let mut heldout = None;
+    if state.step == cfg.steps {
+        nav.save(&base_dir)?;
+        if cfg.heldout_houses > 0 {
+            let score = score_heldout(&mut nav, cfg, &device)?;
+            write_atomic(
+                &out.join("heldout.json"),
+                serde_json::to_string_pretty(&score)?.as_bytes(),
+            )?;
+            heldout = Some(score);
+        }
+    }
+    Ok(PretrainReport {
+        steps: state.step,
+        initial_loss: state.initial_loss.unwrap_or(f64::NAN),
+        final_loss: state.last_loss.unwrap_or(f64::NAN),
+        base_dir,
+        heldout,
+    })
+}
+
+/// Teacher-forced scores of `nav` on the config's held-out houses.
+pub fn score_heldout(
+    nav: &mut NavModel,
+    cfg: &PretrainConfig,
+    device: &Device,
+) -> Result<HeldoutScore> {
+    let set = qa_set(nav, &cfg.plan(true)?, cfg.seed ^ 1)?;
+    let (mut loss, mut correct, mut tokens) = (0.0, 0, 0);
+    let mut exact = [(0usize, 0usize); 2];
+    let mut side = (0usize, 0usize);
+    let all: Vec<usize> = (0..set.items.len()).collect();
+    for chunk in all.chunks(cfg.batch_size.max(1)) {
+        let s = score_batch(nav, &set, chunk, false, device)?;
+        loss += s.loss.to_scalar::<f32>()? as f64 * s.tokens as f64;
+        correct += s.correct_tokens;
+        tokens += s.tokens;
+        for ((&k, ok), first) in chunk.iter().zip(s.exact).zip(s.first_right) {
+            let locate = set.items[k].kind == Kind::Locate;
+            let e = &mut exact[usize::from(locate)];
+            e.0 += usize::from(ok);
+            e.1 += 1;
+            if locate {
+                side.0 += usize::from(first);
+                side.1 += 1;
+            }
+        }
+    }
+    let mut firsts = std::collections::HashMap::<u32, usize>::new();
+    for it in set.items.iter().filter(|i| i.kind == Kind::Locate) {
+        *firsts.entry(it.targets[0]).or_default() += 1;
+    }
+    let majority = firsts.values().copied().max().unwrap_or(0);
+    let share = |(a, n): (usize, usize)| a as f64 / n.max(1) as f64;
+    Ok(HeldoutScore {
+        questions: set.items.len(),
+        loss: loss / tokens.max(1) as f64,
+        token_acc: correct as f64 / tokens.max(1) as f64,
+        describe_exact: share(exact[0]),
+        locate_exact: share(exact[1]),
+        locate_side: share(side),
+        locate_side_majority: share((majority, side.1)),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use housesim::perception::Seen;
+
+    fn seen(category: &str, pixels: u32, distance: f32) -> Seen {
+        Seen {
+            category: category.into(),
+            pixels,
+            distance,
+        }
+    }
+
+    /// The answers say what each view shows, and where the asked object is seen most.
+    #[test]
+    fn answers_describe_the_views_and_locate_the_target() {
+        let s = PerceptionSample {
+            house_seed: 0,
+            state: housesim::motion::AgentState {
+                x: 0.0,
+                z: 0.0,
+                yaw: 180,
+            },
+            views: Default::default(),
+            seen: [
+                vec![seen("bed", 300, 2.26), seen("plant", 40, 3.1)],
+                vec![seen("bed", 900, 1.9)],
+                vec![],
+            ],
+        };
+        let cats = vec!["couch".to_string()];
+        let mut asked_bed = false;
+        let mut asked_couch = false;
+        for seed in 0..40 {
+            let [d, l] = questions(&s, &cats, &mut ChaCha8Rng::seed_from_u64(seed));
+            assert_eq!(
+                d.answer,
+                "left: bed 2.5 m, plant 3.0 m. front: bed 2.0 m. right: nothing."
+            );
+            assert!(d.prompt.starts_with(VIEWS_LINE) && d.prompt.ends_with("What do you see?"));
+            match l.prompt.rsplit("Where is the ").next().unwrap() {
+                "bed?" => {
+                    asked_bed = true;
+                    assert_eq!(l.answer, "front, 2.0 m.");
+                }
+                "plant?" => assert_eq!(l.answer, "left, 3.0 m."),
+                "couch?" => {
+                    asked_couch = true;
+                    assert_eq!(l.answer, "not in view.");
+                }
+                other => panic!("unexpected question {other:?}"),
+            }
+        }
+        assert!(asked_bed && asked_couch);
+    }
+}
