@@ -14,18 +14,18 @@ use crate::look::{object_look, scale, ObjLook};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Preset {
-    /// 3-5 rooms in about 9 x 7 m (quickstart).
+    /// 3-5 rooms in about 9 x 7 m.
     Small,
     /// 6-9 rooms in about 15 x 11 m.
     Default,
     /// 3 rooms in about 6.5 x 5 m, large furniture as the only targets, short subtasks and an
     /// expert that stops facing the target: an easier visual task than LH-VLN's, for small
-    /// models (the quickstart's tiny model still does not learn it in minutes; see the README).
+    /// models (the tiny model did not learn it in minutes on the old `hf` init; see the README).
     Studio,
     /// One open room of about 5.5 x 4.5 m holding six pieces of furniture that look nothing
     /// alike ([`ARENA_FURNITURE`]), the studio's task rules, consecutive targets in the same
-    /// room: the target is mostly in one of the three views and `stop` has a clear cue. Still
-    /// not learnt by the tiny model in minutes (see the README).
+    /// room: the target is mostly in one of the three views and `stop` has a clear cue. The
+    /// quickstart's preset: its 16-minute run lifts the tiny policy just above random (README).
     Arena,
 }
 
