@@ -297,6 +297,11 @@ fn qa_set(nav: &NavModel, plan: &PerceptionPlan, seed: u64) -> Result<QaSet> {
         .collect();
     categories.sort();
     categories.dedup();
+    ensure!(
+        !categories.is_empty(),
+        "no view of the {} houses shows an object: nothing to ask about",
+        plan.houses
+    );
     let mut items = Vec::with_capacity(2 * samples.len());
     for (i, s) in samples.iter().enumerate() {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (i as u64).wrapping_mul(0x9E37_79B9));
