@@ -212,6 +212,10 @@ fn base_model(
     device: &Device,
 ) -> Result<(Qwen25VL, QwenTokenizer, ImageProcessor)> {
     let dtype = spec.dtype()?;
+    let base = match &spec.base_adapter {
+        Some(dir) => Some(base_spec(dir, spec)?),
+        None => None,
+    };
     let (model, tokenizer, mut processor) = match spec.preset.as_str() {
         "tiny" => {
             let tok = tiny_tokenizer()?;
@@ -225,14 +229,11 @@ fn base_model(
             v["vision_end_token_id"] = sp.vision_end.into();
             let cfg = Config::from_value(&v).context("the built-in tiny config")?;
             // A domain base was pretrained from the random weights of its own seed and init.
-            let (seed, init) = match &spec.base_adapter {
-                Some(dir) => {
-                    let base = base_spec(dir, spec)?;
-                    (base.seed, base.init)
-                }
-                None => (spec.seed, spec.init.clone()),
+            let (seed, init) = match &base {
+                Some(b) => (b.seed, b.init.as_str()),
+                None => (spec.seed, spec.init.as_str()),
             };
-            let init = match init.as_str() {
+            let init = match init {
                 "fan_in" => RandomInit::FanIn,
                 "hf" => RandomInit::Std(0.02),
                 other => bail!("model init {other:?} is not one of fan_in, hf"),

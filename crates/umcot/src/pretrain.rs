@@ -29,9 +29,9 @@ use serde::{Deserialize, Serialize};
 use crate::navmodel::{build_batch, ModelSpec, NavModel, SeqInput};
 use crate::train::checkpoint::{write_atomic, CheckpointDir};
 use crate::train::loss::masked_ce;
-use crate::train::optim::{AdamW, AdamWConfig, CosineSchedule, Grads};
+use crate::train::optim::{CosineSchedule, Grads};
 use crate::train::trainer::{
-    device, load_checkpoint, progress_bar, restore_optimizer, save_checkpoint, truncate_metrics,
+    device, load_checkpoint, optimizer, progress_bar, save_checkpoint, truncate_metrics,
     EpochOrder, RunOptions, RunState,
 };
 
@@ -335,7 +335,9 @@ struct BatchScore {
     loss: Tensor,
     correct_tokens: usize,
     tokens: usize,
+    /// Per item: every answer token right (evaluation batches only).
     exact: Vec<bool>,
+    /// Per item: the first answer token right (evaluation batches only).
     first_right: Vec<bool>,
 }
 
@@ -370,15 +372,17 @@ fn score_batch(
         .flat_map(|&k| set.items[k].targets.iter().copied())
         .collect();
     let n = targets.len();
-    let pred: Vec<u32> = logits.argmax(1)?.to_vec1()?;
-    let mut exact = Vec::with_capacity(picks.len());
-    let mut first_right = Vec::with_capacity(picks.len());
-    let mut off = 0;
-    for &k in picks {
-        let m = set.items[k].targets.len();
-        exact.push(pred[off..off + m] == targets[off..off + m]);
-        first_right.push(m > 0 && pred[off] == targets[off]);
-        off += m;
+    // Per-answer scores are for evaluation; a training step needs only the loss.
+    let (mut exact, mut first_right) = (Vec::new(), Vec::new());
+    if !grad {
+        let pred: Vec<u32> = logits.argmax(1)?.to_vec1()?;
+        let mut off = 0;
+        for &k in picks {
+            let m = set.items[k].targets.len();
+            exact.push(pred[off..off + m] == targets[off..off + m]);
+            first_right.push(m > 0 && pred[off] == targets[off]);
+            off += m;
+        }
     }
     let ce = masked_ce(
         &logits.unsqueeze(0)?,
@@ -505,17 +509,7 @@ pub fn pretrain(cfg: &PretrainConfig, out: &Path, run: RunOptions) -> Result<Pre
         .into_iter()
         .filter(|(name, _)| name != "model.embed_tokens.new_rows")
         .collect();
-    let mut opt = AdamW::new(
-        params,
-        AdamWConfig {
-            lr: cfg.lr,
-            weight_decay: cfg.weight_decay,
-            ..AdamWConfig::default()
-        },
-    )?;
-    if let Some(t) = opt_state {
-        restore_optimizer(&mut opt, t)?;
-    }
+    let mut opt = optimizer(params, cfg.lr, cfg.weight_decay, opt_state)?;
     let metrics_path = out.join("metrics.jsonl");
     truncate_metrics(&metrics_path, state.step)?;
 

@@ -337,18 +337,7 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
             "the checkpoint's model spec differs from the config's [model]"
         );
     }
-    let params = nav.trainable();
-    let mut opt = AdamW::new(
-        params,
-        AdamWConfig {
-            lr: s.lr,
-            weight_decay: s.weight_decay,
-            ..AdamWConfig::default()
-        },
-    )?;
-    if let Some(t) = opt_state {
-        restore_optimizer(&mut opt, t)?;
-    }
+    let mut opt = optimizer(nav.trainable(), s.lr, s.weight_decay, opt_state)?;
     truncate_metrics(&metrics_path, state.step)?;
 
     // Frame embeddings once (frozen tower) or, with trainable vision adapters, the frames'
@@ -506,8 +495,29 @@ pub(crate) fn load_checkpoint(
     Ok((nav, st, tensors))
 }
 
+/// AdamW over `params`, continuing from a checkpoint's optimizer tensors when given.
+pub(crate) fn optimizer(
+    params: Vec<(String, candle_core::Var)>,
+    lr: f64,
+    weight_decay: f64,
+    state: Option<HashMap<String, Tensor>>,
+) -> Result<AdamW> {
+    let mut opt = AdamW::new(
+        params,
+        AdamWConfig {
+            lr,
+            weight_decay,
+            ..AdamWConfig::default()
+        },
+    )?;
+    if let Some(t) = state {
+        restore_optimizer(&mut opt, t)?;
+    }
+    Ok(opt)
+}
+
 /// Loads the moments and step count [`save_checkpoint`] wrote into `opt`.
-pub(crate) fn restore_optimizer(opt: &mut AdamW, t: HashMap<String, Tensor>) -> Result<()> {
+fn restore_optimizer(opt: &mut AdamW, t: HashMap<String, Tensor>) -> Result<()> {
     let steps = t
         .get("__steps")
         .context("optimizer.safetensors lacks __steps")?
