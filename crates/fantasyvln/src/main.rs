@@ -55,6 +55,8 @@ enum Command {
 }
 
 fn main() {
+    // Allocator and thread settings for candle's CPU path, before any thread starts.
+    qwen25vl::runtime::tune();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

@@ -6,6 +6,7 @@ pub mod env;
 pub mod episode;
 pub mod eval;
 pub mod format;
+pub mod interval;
 pub mod metrics;
 pub mod results;
 

@@ -171,6 +171,11 @@ fn mean_or_zero(sum: f64, n: usize) -> f64 {
 }
 
 impl NavigationMetrics {
+    /// Per episode, whether each subtask succeeded (the input of ISR).
+    pub fn subtask_outcomes(&self) -> &[Vec<bool>] {
+        &self.subtask_successes
+    }
+
     /// An empty bucket.
     pub fn new() -> Self {
         Self::default()

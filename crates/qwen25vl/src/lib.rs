@@ -14,6 +14,7 @@
 //! - [`check`], [`bench`]: `fantasyvln model check` and `fantasyvln model bench`.
 #![warn(missing_docs)]
 
+pub mod attention;
 pub mod bench;
 pub mod chat;
 pub mod check;
@@ -25,6 +26,7 @@ pub mod ops;
 pub mod peft;
 pub mod preprocess;
 pub mod rope;
+pub mod runtime;
 pub mod text;
 pub mod tokenizer;
 pub mod trainable;

@@ -1,6 +1,7 @@
 //! `Qwen2_5_VLForConditionalGeneration`: vision tower + splice of image embeddings into the
 //! token embeddings + M-RoPE decoder + `lm_head`.
 
+use crate::attention::AttnSpans;
 use crate::config::Config;
 use crate::lora::LoraLinear;
 use crate::ops::{self, ForwardMode};
@@ -241,7 +242,24 @@ impl Qwen25VL {
             .mrope
             .tables_from_tensor(inp.position_ids, self.dtype())?;
         self.model
-            .forward(&x, &tables, inp.attention_mask, None, mode)
+            .forward(&x, &tables, inp.attention_mask, None, None, mode)
+    }
+
+    /// [`Qwen25VL::forward_hidden`] with attention restricted to `spans` (e.g. a packed batch:
+    /// several sequences back to back in one row, see [`AttnSpans::packed`]). The
+    /// input's `attention_mask` must be `None`.
+    pub fn forward_hidden_spans(
+        &self,
+        inp: &ForwardInput,
+        spans: &AttnSpans,
+        mode: ForwardMode,
+    ) -> Result<Tensor> {
+        let x = self.splice(inp.input_ids, inp.image_embeds)?;
+        let tables = self
+            .mrope
+            .tables_from_tensor(inp.position_ids, self.dtype())?;
+        self.model
+            .forward(&x, &tables, inp.attention_mask, Some(spans), None, mode)
     }
 
     /// Logits `[B, L, vocab]` of a forward without cache.
@@ -259,9 +277,14 @@ impl Qwen25VL {
         cache: &mut KvCache,
     ) -> Result<Tensor> {
         let tables = self.mrope.tables(&[pos], self.dtype(), self.device())?;
-        let h = self
-            .model
-            .forward(embeds, &tables, None, Some(cache), ForwardMode::Inference)?;
+        let h = self.model.forward(
+            embeds,
+            &tables,
+            None,
+            None,
+            Some(cache),
+            ForwardMode::Inference,
+        )?;
         let l = h.dim(1)?;
         let last = h.narrow(1, l - 1, 1)?.squeeze(1)?;
         Ok(self.lm_head.forward(&last)?.squeeze(0)?)

@@ -1,6 +1,7 @@
 //! The Qwen2 decoder with GQA and M-RoPE (`Qwen2_5_VLTextModel`, checkpoint prefix `model.`),
 //! with a per-layer KV cache for incremental decoding.
 
+use crate::attention::{self, AttnSpans};
 use crate::config::TextConfig;
 use crate::lora::LoraLinear;
 use crate::ops::{self, ForwardMode};
@@ -221,12 +222,17 @@ impl TextModel {
 
     /// Runs the decoder on `x` `[B, L, hidden]`; returns the final-norm hidden states.
     /// `pad_mask` `[B, Lk]` (1 keep, 0 padding, over cached + new positions) is optional.
-    /// A `cache` appends keys/values (inference only).
+    /// `spans` replaces the causal mask by explicit key ranges per query (packed batches; no
+    /// padding mask or cache with it). A `cache` appends keys/values (inference only).
+    ///
+    /// Training on CPU f32 runs the fused attention ([`attention::attention`]), which never
+    /// materialises the score matrix; so does every forward given `spans`.
     pub fn forward(
         &self,
         x: &Tensor,
         rope: &RopeTables,
         pad_mask: Option<&Tensor>,
+        spans: Option<&AttnSpans>,
         mut cache: Option<&mut KvCache>,
         mode: ForwardMode,
     ) -> Result<Tensor> {
@@ -234,6 +240,31 @@ impl TextModel {
             bail!("the KV cache is inference-only; use ForwardMode::Inference with a cache");
         }
         let (b, l, _) = x.dims3()?;
+        if spans.is_some() && (pad_mask.is_some() || cache.is_some()) {
+            bail!("attention spans cannot be combined with a padding mask or a KV cache");
+        }
+        let fused_causal = mode == ForwardMode::Differentiable
+            && pad_mask.is_none()
+            && cache.is_none()
+            && x.device().is_cpu()
+            && x.dtype() == DType::F32
+            && !crate::runtime::composed_attention_forced();
+        let causal;
+        let spans = match spans {
+            Some(s) => Some(s),
+            None if fused_causal => {
+                causal = AttnSpans::causal(b, l, 0);
+                Some(&causal)
+            }
+            None => None,
+        };
+        if let Some(s) = spans {
+            let mut h = x.clone();
+            for layer in &self.layers {
+                h = layer.forward_spans(&h, rope, s, self.cfg.rms_norm_eps, mode)?;
+            }
+            return ops::rms_norm(&h, &self.norm, self.cfg.rms_norm_eps, mode).map_err(Into::into);
+        }
         let past = cache.as_ref().map(|c| c.len()).unwrap_or(0);
         // Long causal prompts without padding: attention in query chunks that skip the masked
         // upper triangle (inference only; same numbers, about half the attention work).
@@ -289,6 +320,29 @@ impl TextModel {
 }
 
 impl DecoderLayer {
+    /// The layer with attention restricted to `spans` (no cache).
+    fn forward_spans(
+        &self,
+        x: &Tensor,
+        rope: &RopeTables,
+        spans: &AttnSpans,
+        eps: f64,
+        mode: ForwardMode,
+    ) -> Result<Tensor> {
+        let n = ops::rms_norm(x, &self.input_layernorm, eps, mode)?;
+        let a = self.self_attn.forward_spans(&n, rope, spans, mode)?;
+        let x = (x + a)?;
+        self.mlp_residual(&x, eps, mode)
+    }
+
+    fn mlp_residual(&self, x: &Tensor, eps: f64, mode: ForwardMode) -> Result<Tensor> {
+        let n = ops::rms_norm(x, &self.post_attention_layernorm, eps, mode)?;
+        let g = ops::linear(&self.mlp.gate_proj, &n)?.silu()?;
+        let u = ops::linear(&self.mlp.up_proj, &n)?;
+        let m = ops::linear(&self.mlp.down_proj, &(g * u)?)?;
+        Ok((x + m)?)
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn forward(
         &self,
@@ -306,15 +360,66 @@ impl DecoderLayer {
             .self_attn
             .forward(&n, rope, mask, chunk, idx, cache, mode)?;
         let x = (x + a)?;
-        let n = ops::rms_norm(&x, &self.post_attention_layernorm, eps, mode)?;
-        let g = ops::linear(&self.mlp.gate_proj, &n)?.silu()?;
-        let u = ops::linear(&self.mlp.up_proj, &n)?;
-        let m = ops::linear(&self.mlp.down_proj, &(g * u)?)?;
-        Ok((x + m)?)
+        self.mlp_residual(&x, eps, mode)
     }
 }
 
 impl Attention {
+    /// `q`, `k`, `v` `(b, heads, l, hd)` with the rotary embedding applied to `q` and `k`.
+    fn project(
+        &self,
+        x: &Tensor,
+        rope: &RopeTables,
+        mode: ForwardMode,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let (b, l, _) = x.dims3()?;
+        let (nh, nkv, hd) = (self.num_heads, self.num_kv_heads, self.head_dim);
+        let q = ops::linear(&self.q_proj, x)?
+            .reshape((b, l, nh, hd))?
+            .transpose(1, 2)?
+            .contiguous()?;
+        let k = ops::linear(&self.k_proj, x)?
+            .reshape((b, l, nkv, hd))?
+            .transpose(1, 2)?
+            .contiguous()?;
+        let v = ops::linear(&self.v_proj, x)?
+            .reshape((b, l, nkv, hd))?
+            .transpose(1, 2)?;
+        let (q, k) = match mode {
+            ForwardMode::Inference => (
+                candle_nn::rotary_emb::rope(&q, &rope.cos_half, &rope.sin_half)?,
+                candle_nn::rotary_emb::rope(&k, &rope.cos_half, &rope.sin_half)?,
+            ),
+            ForwardMode::Differentiable => {
+                let cos = rope.cos.unsqueeze(1)?;
+                let sin = rope.sin.unsqueeze(1)?;
+                (
+                    ops::apply_rotary(&q, &cos, &sin)?,
+                    ops::apply_rotary(&k, &cos, &sin)?,
+                )
+            }
+        };
+        Ok((q, k, v))
+    }
+
+    /// Attention restricted to `spans`, through the fused op where the device allows.
+    fn forward_spans(
+        &self,
+        x: &Tensor,
+        rope: &RopeTables,
+        spans: &AttnSpans,
+        mode: ForwardMode,
+    ) -> Result<Tensor> {
+        let (b, l, _) = x.dims3()?;
+        let (q, k, v) = self.project(x, rope, mode)?;
+        let scale = 1.0 / (self.head_dim as f64).sqrt();
+        let o = attention::attention(&q, &k, &v, spans, scale)?;
+        let o = o
+            .transpose(1, 2)?
+            .reshape((b, l, self.num_heads * self.head_dim))?;
+        Ok(ops::linear(&self.o_proj, &o)?)
+    }
+
     /// Causal attention of `q` `(b, nh, l, hd)` over `k`, `v` `(b, nkv, past + l, hd)` in query
     /// chunks of `chunk` rows; each chunk only sees the keys up to its last position.
     #[allow(clippy::too_many_arguments)]
@@ -370,31 +475,7 @@ impl Attention {
     ) -> Result<Tensor> {
         let (b, l, _) = x.dims3()?;
         let (nh, nkv, hd) = (self.num_heads, self.num_kv_heads, self.head_dim);
-        let q = ops::linear(&self.q_proj, x)?
-            .reshape((b, l, nh, hd))?
-            .transpose(1, 2)?
-            .contiguous()?;
-        let k = ops::linear(&self.k_proj, x)?
-            .reshape((b, l, nkv, hd))?
-            .transpose(1, 2)?
-            .contiguous()?;
-        let v = ops::linear(&self.v_proj, x)?
-            .reshape((b, l, nkv, hd))?
-            .transpose(1, 2)?;
-        let (q, k) = match mode {
-            ForwardMode::Inference => (
-                candle_nn::rotary_emb::rope(&q, &rope.cos_half, &rope.sin_half)?,
-                candle_nn::rotary_emb::rope(&k, &rope.cos_half, &rope.sin_half)?,
-            ),
-            ForwardMode::Differentiable => {
-                let cos = rope.cos.unsqueeze(1)?;
-                let sin = rope.sin.unsqueeze(1)?;
-                (
-                    ops::apply_rotary(&q, &cos, &sin)?,
-                    ops::apply_rotary(&k, &cos, &sin)?,
-                )
-            }
-        };
+        let (q, k, v) = self.project(x, rope, mode)?;
         let (k, v) = match cache {
             Some(c) => c.append(idx, &k, &v)?,
             None => (k, v.contiguous()?),

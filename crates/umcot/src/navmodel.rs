@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor, Var};
 use image::RgbImage;
+use qwen25vl::attention::AttnSpans;
 use qwen25vl::chat::{self, ChatOptions, Encoded, Message, Part, Role};
 use qwen25vl::lora::{apply_lora, LoraConfig};
 use qwen25vl::peft::{read_adapter, save_model_adapter, PeftLayout};
@@ -207,6 +208,23 @@ pub struct NavModel {
 /// The most frames the embedding cache holds before it is cleared.
 const MAX_CACHED_FRAMES: usize = 200_000;
 
+/// The `tiny` preset's architecture with the ids of the built-in tokenizer.
+pub fn tiny_config() -> Result<Config> {
+    tiny_config_for(&tiny_tokenizer()?)
+}
+
+fn tiny_config_for(tok: &QwenTokenizer) -> Result<Config> {
+    let mut v: serde_json::Value =
+        serde_json::from_str(TINY_CONFIG).context("the built-in tiny config")?;
+    let sp = tok.specials();
+    v["vocab_size"] = tok.vocab_size().into();
+    v["image_token_id"] = sp.image_pad.into();
+    v["video_token_id"] = sp.video_pad.into();
+    v["vision_start_token_id"] = sp.vision_start.into();
+    v["vision_end_token_id"] = sp.vision_end.into();
+    Config::from_value(&v).context("the built-in tiny config")
+}
+
 fn base_model(
     spec: &ModelSpec,
     device: &Device,
@@ -219,15 +237,7 @@ fn base_model(
     let (model, tokenizer, mut processor) = match spec.preset.as_str() {
         "tiny" => {
             let tok = tiny_tokenizer()?;
-            let mut v: serde_json::Value =
-                serde_json::from_str(TINY_CONFIG).context("the built-in tiny config")?;
-            let sp = tok.specials();
-            v["vocab_size"] = tok.vocab_size().into();
-            v["image_token_id"] = sp.image_pad.into();
-            v["video_token_id"] = sp.video_pad.into();
-            v["vision_start_token_id"] = sp.vision_start.into();
-            v["vision_end_token_id"] = sp.vision_end.into();
-            let cfg = Config::from_value(&v).context("the built-in tiny config")?;
+            let cfg = tiny_config_for(&tok)?;
             // A domain base was pretrained from the random weights of its own seed and init.
             let (seed, init) = match &base {
                 Some(b) => (b.seed, b.init.as_str()),
@@ -677,7 +687,10 @@ impl NavModel {
             position_ids: &batch.position_ids,
             attention_mask: None,
         };
-        let hidden = self.model.forward_hidden(&inp, mode)?;
+        let hidden = match &batch.spans {
+            Some(spans) => self.model.forward_hidden_spans(&inp, spans, mode)?,
+            None => self.model.forward_hidden(&inp, mode)?,
+        };
         let (b, l, h) = hidden.dims3()?;
         let flat = hidden.reshape((b * l, h))?;
         let picked = flat.index_select(&batch.rows, 0)?;
@@ -700,6 +713,8 @@ pub struct SeqBatch {
     pub grids: Vec<Grid>,
     /// Flat indices `b * L + t` of the positions whose logits are needed.
     pub rows: Tensor,
+    /// The packed layout's attention spans (`None`: right-padded rows, causal attention).
+    pub spans: Option<AttnSpans>,
 }
 
 /// One sequence for [`build_batch`]: ids, the grids of its images and their embeddings.
@@ -716,24 +731,71 @@ pub struct SeqInput<'a> {
     pub rows: &'a [usize],
 }
 
-/// Right-pads sequences into one batch. Padding sits after every real token, so causal attention
-/// never lets a real token see it and no attention mask is needed.
+/// How [`build_batch`] lays out its sequences.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BatchLayout {
+    /// One row per sequence, right-padded to the longest. Padding sits after every real token,
+    /// so causal attention never lets a real token see it and no attention mask is needed.
+    Padded,
+    /// All sequences back to back in one row, each attending only to itself
+    /// ([`AttnSpans::packed`]): no compute goes to padding. Needs the fused attention (CPU f32)
+    /// to pay; elsewhere it falls back to a `(total x total)` mask.
+    Packed,
+}
+
+impl BatchLayout {
+    /// Packed where the fused attention runs (CPU f32), padded elsewhere.
+    pub fn auto(nav: &NavModel) -> BatchLayout {
+        if nav.model.device().is_cpu()
+            && nav.model.dtype() == candle_core::DType::F32
+            && !qwen25vl::runtime::composed_attention_forced()
+        {
+            BatchLayout::Packed
+        } else {
+            BatchLayout::Padded
+        }
+    }
+}
+
+/// Lays sequences out as one batch in the layout [`BatchLayout::auto`] picks.
 pub fn build_batch(nav: &NavModel, seqs: &[SeqInput<'_>]) -> Result<SeqBatch> {
+    build_batch_as(nav, seqs, BatchLayout::auto(nav))
+}
+
+/// Lays sequences out as one batch in `layout`; the logits at the requested rows do not depend
+/// on the layout (up to float summation order).
+pub fn build_batch_as(
+    nav: &NavModel,
+    seqs: &[SeqInput<'_>],
+    layout: BatchLayout,
+) -> Result<SeqBatch> {
     let dev = nav.model.device();
-    let l = seqs
+    let longest = seqs
         .iter()
         .map(|s| s.ids.len())
         .max()
         .context("empty batch")?;
+    let lengths: Vec<usize> = seqs.iter().map(|s| s.ids.len()).collect();
+    let total: usize = lengths.iter().sum();
+    // Row width and where each sequence starts in the flat `row * width + t` index.
+    let (n_rows, width) = match layout {
+        BatchLayout::Padded => (seqs.len(), longest),
+        BatchLayout::Packed => (1, total),
+    };
     let pad = nav.tokenizer.specials().endoftext;
-    let mut ids = Vec::with_capacity(seqs.len() * l);
+    let mut ids = Vec::with_capacity(n_rows * width);
     let mut ropes = Vec::with_capacity(seqs.len());
     let mut rows = Vec::new();
     let mut embeds = Vec::new();
     let mut pixels = Vec::new();
     let mut grids = Vec::new();
-    for (b, s) in seqs.iter().enumerate() {
+    let mut start = 0usize;
+    for s in seqs.iter() {
         let mut r = nav.model.rope_index(s.ids, None, s.grids)?;
+        let fill = match layout {
+            BatchLayout::Padded => longest - s.ids.len(),
+            BatchLayout::Packed => 0,
+        };
         let next = r
             .pos
             .iter()
@@ -742,12 +804,13 @@ pub fn build_batch(nav: &NavModel, seqs: &[SeqInput<'_>]) -> Result<SeqBatch> {
             .unwrap_or(-1)
             + 1;
         for ax in 0..3 {
-            r.pos[ax].extend((0..(l - s.ids.len()) as i64).map(|k| next + k));
+            r.pos[ax].extend((0..fill as i64).map(|k| next + k));
         }
         ropes.push(r);
         ids.extend_from_slice(s.ids);
-        ids.extend(std::iter::repeat_n(pad, l - s.ids.len()));
-        rows.extend(s.rows.iter().map(|&t| (b * l + t) as u32));
+        ids.extend(std::iter::repeat_n(pad, fill));
+        rows.extend(s.rows.iter().map(|&t| (start + t) as u32));
+        start += s.ids.len() + fill;
         if let Some(e) = s.image_embeds {
             embeds.push(e.clone());
         }
@@ -763,14 +826,28 @@ pub fn build_batch(nav: &NavModel, seqs: &[SeqInput<'_>]) -> Result<SeqBatch> {
             Some(Tensor::cat(&xs, 0)?)
         })
     };
+    let position_ids = match layout {
+        BatchLayout::Padded => qwen25vl::rope::batch_position_ids(&ropes, dev)?,
+        BatchLayout::Packed => {
+            // One row: each axis is the sequences' positions one after the other.
+            let mut flat = Vec::with_capacity(3 * total);
+            for ax in 0..3 {
+                for r in &ropes {
+                    flat.extend_from_slice(&r.pos[ax]);
+                }
+            }
+            Tensor::from_vec(flat, (3, 1, total), dev)?
+        }
+    };
     let n = rows.len();
     Ok(SeqBatch {
-        input_ids: Tensor::from_vec(ids, (seqs.len(), l), dev)?,
-        position_ids: qwen25vl::rope::batch_position_ids(&ropes, dev)?,
+        input_ids: Tensor::from_vec(ids, (n_rows, width), dev)?,
+        position_ids,
         image_embeds: cat(embeds)?,
         pixels: cat(pixels)?,
         grids,
         rows: Tensor::from_vec(rows, n, dev)?,
+        spans: (layout == BatchLayout::Packed).then(|| AttnSpans::packed(&lengths)),
     })
 }
 

@@ -119,6 +119,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         seed: args.seed,
         preset: args.preset.parse().context("--preset")?,
         vqvae: &args.vqvae,
+        train_trajectories: None,
     };
     let options = policy_options(args.temperature, args.seed)?;
     let base = base_adapter(&args.base)?;
@@ -139,8 +140,8 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             model_dir: &args.out,
             options,
         };
-        let (m, aps) = eval_agent(&data, &episodes, name, &baseline, args.seed, &out, true)?;
-        table.push((name.to_string(), m, aps));
+        let e = eval_agent(&data, &episodes, name, &baseline, args.seed, &out, true)?;
+        table.push((name.to_string(), e.metrics, e.aps));
     }
     for v in VARIANTS
         .iter()
@@ -186,7 +187,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             model_dir: &model_dir,
             options,
         };
-        let (m, aps) = eval_agent(
+        let e = eval_agent(
             &data,
             &episodes,
             "fantasyvln",
@@ -206,10 +207,10 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             "non_cot_action_acc_last10": tail_mean(&acc, 10),
             "align_kl_last10": tail_mean(&kl, 10),
             "train_seconds": secs,
-            "test": serde_json::to_value(m)?,
-            "APS": aps,
+            "test": e.to_json()?,
+            "APS": e.aps,
         }));
-        table.push((format!("fantasyvln:{}", v.name), m, aps));
+        table.push((format!("fantasyvln:{}", v.name), e.metrics, e.aps));
     }
 
     // The two tables: training figures per variant, then the test metrics of every agent.

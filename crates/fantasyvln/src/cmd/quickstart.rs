@@ -1,7 +1,9 @@
 //! `fantasyvln quickstart`: the whole pipeline on the embedded simulator in one command —
-//! generate an arena dataset (40 one-room houses x 4 tasks), prepare UM-CoT samples (template annotator, the shipped domain
-//! VAR tokenizer), train the `tiny` preset with cross-mode alignment, and evaluate `random`,
-//! `forward`, `oracle` and the trained policy on the test split.
+//! generate an arena dataset (80 one-room houses x 4 tasks), prepare UM-CoT samples of 112 of
+//! its training trajectories (template annotator, the shipped domain VAR tokenizer), train the
+//! `tiny` preset with cross-mode alignment (the CoT branches on every 4th iteration), and
+//! evaluate `random`, `forward`, `oracle` and the trained policy on the 64 test episodes, each
+//! ISR with its 95% bootstrap interval over episodes.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -49,12 +51,18 @@ pub struct Args {
     /// Print one JSON object (`agents`, `train`) instead of the table.
     #[arg(long)]
     json: bool,
-    /// Scenes of the generated dataset (70/10/20 train/val/test by scene id).
-    #[arg(long, default_value_t = 40)]
+    /// Scenes of the generated dataset (70/10/20 train/val/test by scene id: 80 scenes x 4
+    /// tasks give 64 test episodes).
+    #[arg(long, default_value_t = 80)]
     scenes: usize,
     /// Tasks per scene.
     #[arg(long, default_value_t = 4)]
     tasks_per_scene: usize,
+    /// Training trajectories prepared into samples (the first N of the train split; 0: all).
+    /// Preparation (rendering, VAR-encoding the future views) costs about as much per
+    /// trajectory as training on it, so the default keeps it to a few minutes.
+    #[arg(long, default_value_t = 112)]
+    train_trajectories: usize,
     /// Dataset seed.
     #[arg(long, default_value_t = 7)]
     seed: u64,
@@ -72,9 +80,9 @@ pub struct Args {
     #[arg(long, default_value = "paper")]
     alignment: String,
     /// The CoT branches train on every k-th iteration, the non-CoT step alone in between
-    /// (1: the paper's Algorithm 1 on every iteration; a CoT iteration costs about ten non-CoT
-    /// ones on a CPU, so the default buys the inference-time branch its 1000 updates).
-    #[arg(long, default_value_t = 50)]
+    /// (1: the paper's Algorithm 1 on every iteration; a four-mode iteration costs several
+    /// non-CoT ones on a CPU).
+    #[arg(long, default_value_t = 4)]
     cot_every: usize,
     /// Decoding temperature of the trained policy (0: arg-max).
     #[arg(long, default_value_t = 0.0)]
@@ -112,6 +120,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         seed: args.seed,
         preset: args.preset.parse().context("--preset")?,
         vqvae: &args.vqvae,
+        train_trajectories: (args.train_trajectories > 0).then_some(args.train_trajectories),
     };
     let options = policy_options(args.temperature, args.seed)?;
     let samples = args.out.join("samples");
@@ -163,20 +172,38 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             episodes.len()
         ));
         let out = args.out.join(format!("results_{name}.jsonl"));
-        let (m, aps) = eval_agent(&data, &episodes, name, &policy, args.seed, &out, !args.json)?;
-        table.push((name, m, aps));
-        let mut v = serde_json::to_value(m)?;
-        v["APS"] = json!(aps);
-        agents.insert(name.to_string(), v);
+        let e = eval_agent(&data, &episodes, name, &policy, args.seed, &out, !args.json)?;
+        table.push((name, e.metrics, e.aps));
+        agents.insert(name.to_string(), e.to_json()?);
     }
+    let cot_updates = cot_updates(&report.metrics)?;
     if args.json {
         let out = json!({
             "agents": agents,
-            "train": {"steps": report.steps, "initial_loss": report.initial_loss, "final_loss": report.final_loss},
+            "train": {
+                "steps": report.steps,
+                "initial_loss": report.initial_loss,
+                "final_loss": report.final_loss,
+                "cot_every": args.cot_every,
+                "cot_updates": cot_updates,
+            },
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         print!("{}", metric_table(&table));
+        for (name, v) in &agents {
+            if let Some(ci) = v["ISR_ci"].as_array() {
+                println!(
+                    "{name:<24} ISR 95% interval over episodes: [{:.1}, {:.1}]",
+                    100.0 * ci[0].as_f64().unwrap_or(f64::NAN),
+                    100.0 * ci[1].as_f64().unwrap_or(f64::NAN)
+                );
+            }
+        }
+        println!(
+            "CoT branches trained on {cot_updates} of {} iterations (every {})",
+            report.steps, args.cot_every
+        );
         println!(
             "train: {} iterations, loss {:.3} -> {:.3}; everything is under {} ({:.0} s)",
             report.steps,
@@ -201,6 +228,8 @@ pub struct DataPlan<'a> {
     pub preset: housesim::Preset,
     /// The VAR tokenizer for the V-CoT tokens.
     pub vqvae: &'a Path,
+    /// Prepare only the first N training trajectories (`None`: all).
+    pub train_trajectories: Option<usize>,
 }
 
 impl DataPlan<'_> {
@@ -221,7 +250,15 @@ impl DataPlan<'_> {
             self.preset,
             say,
         )?;
-        ensure_samples(data, samples, self.seed, self.vqvae, progress, say)
+        ensure_samples(
+            data,
+            samples,
+            self.seed,
+            self.vqvae,
+            self.train_trajectories,
+            progress,
+            say,
+        )
     }
 }
 
@@ -272,12 +309,14 @@ pub fn ensure_dataset(
 }
 
 /// Prepares the train split's UM-CoT samples (template annotator, the VAR tokenizer `vqvae`,
-/// 112-px images) into `samples` unless a complete store is there; an interrupted run resumes.
+/// 112-px images; the first `limit` trajectories) into `samples` unless a complete store is
+/// there; an interrupted run resumes.
 pub fn ensure_samples(
     data: &Path,
     samples: &Path,
     seed: u64,
     vqvae: &Path,
+    limit: Option<usize>,
     progress: bool,
     say: &dyn Fn(String),
 ) -> anyhow::Result<()> {
@@ -295,6 +334,7 @@ pub fn ensure_samples(
     opts.image_size = 112;
     opts.seed = seed;
     opts.progress = progress;
+    opts.limit = limit;
     let annotator = umcot::annotate::template::TemplateAnnotator { seed };
     let encoder = umcot::vcot::VqVaeEncoder::load(vqvae, &candle_core::Device::Cpu)?;
     let rep = umcot::prepare::run(&opts, Some(&annotator), &encoder)?;
@@ -378,8 +418,48 @@ pub struct Policy<'a> {
     pub options: PolicyOptions,
 }
 
-/// Evaluates one agent on `episodes` (`fantasyvln` is `policy`); returns the `result` bucket
-/// and the APS.
+/// One agent's evaluation: the `result` bucket, APS and the ISR interval.
+pub struct AgentEval {
+    /// The metrics of every long-horizon episode.
+    pub metrics: lhvln::BucketMetrics,
+    /// Actions per second of the agent's calls.
+    pub aps: f64,
+    /// 95% percentile-bootstrap interval of ISR over episodes (seeded).
+    pub isr_ci: [f64; 2],
+}
+
+impl AgentEval {
+    /// The metrics as JSON with `APS` and `ISR_ci` added.
+    pub fn to_json(&self) -> anyhow::Result<serde_json::Value> {
+        let mut v = serde_json::to_value(self.metrics)?;
+        v["APS"] = json!(self.aps);
+        v["ISR_ci"] = json!(self.isr_ci);
+        Ok(v)
+    }
+}
+
+/// Iterations of a run's `metrics.jsonl` that trained a CoT branch.
+pub fn cot_updates(metrics: &Path) -> anyhow::Result<usize> {
+    let text = std::fs::read_to_string(metrics)
+        .with_context(|| format!("reading {}", metrics.display()))?;
+    let mut n = 0;
+    for (i, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let v: serde_json::Value = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}", metrics.display(), i + 1))?;
+        let cot = v["modes"]
+            .as_object()
+            .is_some_and(|m| m.keys().any(|k| k != "non_cot"));
+        n += usize::from(cot);
+    }
+    Ok(n)
+}
+
+/// Evaluates one agent on `episodes` (`fantasyvln` is `policy`); returns the `result` bucket,
+/// the APS and the ISR interval (bootstrap seeded by `seed`).
 pub fn eval_agent(
     data: &Path,
     episodes: &[Episode],
@@ -388,7 +468,7 @@ pub fn eval_agent(
     seed: u64,
     out: &Path,
     progress: bool,
-) -> anyhow::Result<(lhvln::BucketMetrics, f64)> {
+) -> anyhow::Result<AgentEval> {
     let make_env = |ep: &Episode| -> anyhow::Result<Box<dyn Env>> {
         Ok(Box::new(housesim::HouseEnv::for_scene(data, &ep.scene)?))
     };
@@ -427,5 +507,9 @@ pub fn eval_agent(
         .get("result")
         .cloned()
         .context("no LH episode in the test split")?;
-    Ok((m, summary.aps()))
+    Ok(AgentEval {
+        metrics: m,
+        aps: summary.aps(),
+        isr_ci: lhvln::interval::isr_interval(&summary.records, IsrMode::Micro, seed),
+    })
 }

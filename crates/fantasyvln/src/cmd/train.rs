@@ -1,15 +1,37 @@
-//! `fantasyvln train`: UM-CoT training with cross-mode alignment from a TOML config.
+//! `fantasyvln train`: UM-CoT training with cross-mode alignment from a TOML config, and
+//! `fantasyvln train bench`, the training-throughput benchmark.
 
 use std::path::PathBuf;
 
+use anyhow::{bail, Context};
+use umcot::train::bench::{BenchModel, TrainBenchOptions};
 use umcot::train::{train, RunOptions, TrainConfig};
 
-/// Arguments of `fantasyvln train`.
+/// Arguments of `fantasyvln train`: a config to train, or a subcommand.
 #[derive(clap::Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
 pub struct Args {
+    #[command(subcommand)]
+    cmd: Option<Sub>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+/// Subcommands of `fantasyvln train`.
+#[derive(clap::Subcommand)]
+enum Sub {
+    /// Time training steps on random token sequences (LoRA r32/a64 on every language-model
+    /// linear layer, the 4112 FantasyVLN rows trainable, AdamW, clipping, f32); the PyTorch
+    /// side is `tools/train_bench/bench_torch.py` with the same flags.
+    Bench(BenchArgs),
+}
+
+/// Flags of the training job.
+#[derive(clap::Args)]
+struct RunArgs {
     /// The training config (TOML: `[model]`, `[data]`, `[train]`; see README).
-    #[arg(long)]
-    config: PathBuf,
+    #[arg(long, required = true)]
+    config: Option<PathBuf>,
     /// Continue from the newest checkpoint under `train.out`.
     #[arg(long)]
     resume: bool,
@@ -18,9 +40,49 @@ pub struct Args {
     json: bool,
 }
 
-/// Runs `fantasyvln train`.
+/// Flags of `fantasyvln train bench`.
+#[derive(clap::Args)]
+struct BenchArgs {
+    /// A directory holding a Qwen2.5-VL `config.json` (random-init weights are timed).
+    #[arg(long, conflicts_with = "preset")]
+    config: Option<PathBuf>,
+    /// A built-in architecture instead of `--config`: `tiny` (the quickstart's model).
+    #[arg(long)]
+    preset: Option<String>,
+    /// Tokens per sequence.
+    #[arg(long, default_value_t = 330)]
+    seq: usize,
+    /// Sequences per step.
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// The loss covers the last A positions of each sequence.
+    #[arg(long, default_value_t = 12)]
+    answer: usize,
+    /// Timed steps (the median is reported), after 2 untimed warm-up steps.
+    #[arg(long, default_value_t = 10)]
+    steps: usize,
+    /// Worker threads (default: rayon's, i.e. all cores or RAYON_NUM_THREADS).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Seed of the weights and token ids.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `fantasyvln train` or `train bench`.
 pub fn run(args: Args) -> anyhow::Result<i32> {
-    let cfg = TrainConfig::from_file(&args.config)?;
+    match args.cmd {
+        Some(Sub::Bench(b)) => bench(b),
+        None => run_training(args.run),
+    }
+}
+
+fn run_training(args: RunArgs) -> anyhow::Result<i32> {
+    let path = args.config.context("--config is required")?;
+    let cfg = TrainConfig::from_file(&path)?;
     let report = train(
         &cfg,
         RunOptions {
@@ -43,6 +105,58 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
                 .as_ref()
                 .map(|d| d.display().to_string())
                 .unwrap_or_default()
+        );
+    }
+    Ok(0)
+}
+
+fn bench(a: BenchArgs) -> anyhow::Result<i32> {
+    let model = match (a.config, a.preset.as_deref()) {
+        (Some(dir), None) => BenchModel::ConfigDir(dir),
+        (None, Some("tiny")) => BenchModel::Tiny,
+        (None, Some(other)) => bail!("--preset {other:?} is not one of: tiny"),
+        (None, None) => bail!("give --config DIR (with a config.json) or --preset tiny"),
+        (Some(_), Some(_)) => unreachable!("clap rejects --config with --preset"),
+    };
+    let opts = TrainBenchOptions {
+        model,
+        seq: a.seq,
+        batch: a.batch,
+        answer: a.answer,
+        steps: a.steps,
+        warmup: 2,
+        lora_r: 32,
+        lora_alpha: 64.0,
+        seed: a.seed,
+    };
+    let r = match a.threads {
+        Some(0) => bail!("--threads must be positive"),
+        Some(n) => rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .context("building the thread pool")?
+            .install(|| umcot::train::bench::run(&opts))?,
+        None => umcot::train::bench::run(&opts)?,
+    };
+    if a.json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        println!(
+            "train bench: seq {} x batch {} (loss on the last {}), {} threads: step {:.1} ms \
+             (min {:.1}, max {:.1}), {:.0} tokens/s, {:.2} samples/s; {} trainable parameters; \
+             loss {:.3} -> {:.3}",
+            r.seq,
+            r.batch,
+            r.answer,
+            r.threads,
+            r.step_ms,
+            r.step_ms_min,
+            r.step_ms_max,
+            r.tokens_per_s,
+            r.samples_per_s,
+            r.trainable_params,
+            r.first_loss,
+            r.last_loss
         );
     }
     Ok(0)

@@ -2,6 +2,7 @@
 //! training) and its ablation variants.
 
 pub mod algorithm;
+pub mod bench;
 pub mod checkpoint;
 pub mod loss;
 pub mod optim;

@@ -1,0 +1,53 @@
+//! The quickstart end to end on a tiny plan: its JSON carries the CoT schedule, the number of
+//! iterations that trained the CoT branches, and every agent's ISR interval.
+
+mod common;
+
+#[test]
+fn a_tiny_quickstart_reports_cot_updates_and_isr_intervals() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("qs");
+    let o = out.to_str().unwrap();
+    let run = common::run(&[
+        "quickstart",
+        "--out",
+        o,
+        "--json",
+        "--scenes",
+        "5",
+        "--tasks-per-scene",
+        "1",
+        "--train-trajectories",
+        "2",
+        "--steps",
+        "5",
+        "--cot-every",
+        "2",
+    ]);
+    let v: serde_json::Value = serde_json::from_slice(&run.stdout).expect("one JSON object");
+    let train = &v["train"];
+    assert_eq!(train["steps"], 5);
+    assert_eq!(train["cot_every"], 2);
+    // Iterations 1, 3 and 5 carry the CoT branches.
+    assert_eq!(train["cot_updates"], 3);
+    for agent in ["random", "forward", "oracle", "fantasyvln"] {
+        let a = &v["agents"][agent];
+        let isr = a["ISR"].as_f64().unwrap();
+        let ci: Vec<f64> = a["ISR_ci"]
+            .as_array()
+            .unwrap_or_else(|| panic!("{agent}: no ISR_ci in {a}"))
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        assert_eq!(ci.len(), 2, "{agent}");
+        assert!(
+            ci[0] <= isr && isr <= ci[1],
+            "{agent}: {isr} outside {ci:?}"
+        );
+    }
+    // The oracle succeeds on every subtask of every episode: no spread at all.
+    assert_eq!(
+        v["agents"]["oracle"]["ISR_ci"],
+        serde_json::json!([1.0, 1.0])
+    );
+}
