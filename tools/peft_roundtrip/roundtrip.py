@@ -16,7 +16,7 @@ Usage (from the repository root):
     python -m venv .venv-peft && .venv-peft/bin/pip install -r tools/peft_roundtrip/requirements.txt
     cargo test -p qwen25vl --test lora_peft -- --ignored export_fantasyvln_adapter
     .venv-peft/bin/python tools/peft_roundtrip/roundtrip.py \
-        --model-dir ../shared/fixtures/qwen25vl_tiny \
+        --model-dir fixtures/qwen25vl_tiny \
         --from-fantasyvln tools/peft_roundtrip/fixture/from_fantasyvln \
         --to-fantasyvln tools/peft_roundtrip/fixture/from_peft
 Exit status 0 only when direction 1 agrees within --tol (max |logits difference|).

@@ -6,7 +6,7 @@ Same shape as `fantasyvln model bench --config DIR --random-init`: 60 text token
 tokens; random weights; prints vision encode, prefill (vision + LM, last-position logits) and
 greedy generation of 5 tokens, each the median of 3 runs.
 
-Usage: python bench_torch.py --config shared/fixtures/bench_small/config.json --threads 2
+Usage: python bench_torch.py --config fixtures/bench_small/config.json --threads 2
 """
 import argparse
 import json

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Builds a tiny random Qwen2.5-VL checkpoint and its reference outputs with transformers.
 
-Writes the same files as shared/fixtures/qwen25vl_tiny: config.json (hub flat layout),
+Writes the same files as fixtures/qwen25vl_tiny: config.json (hub flat layout),
 config.transformers5.json, model.safetensors (hub key names), image0.png, ..., expected.safetensors
 (input_ids, pixel_values, pixel_values_pil, image_grid_thw, position_ids, image_embeds, logits,
 generated_ids) and meta.json.

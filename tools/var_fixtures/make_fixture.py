@@ -3,7 +3,7 @@
 
 Imports the modules of a user's checkout of FoundationVision/VAR (``--var-repo``), builds a
 small random VQVAE + VAR with the requested shapes and seeds, and writes the same file set as
-``shared/fixtures/var/``: ``vqvae.pth``, ``var.pth`` (plain state dicts), ``input.png``,
+``fixtures/var/``: ``vqvae.pth``, ``var.pth`` (plain state dicts), ``input.png``,
 ``expected.safetensors`` (input, f, idx_scale1..K, fhat_scale4, fhat_all, rec_scale4, rec_all,
 var_logits_class<c>, var_greedy_cfg<g>_class<c>) and ``meta.json``.
 

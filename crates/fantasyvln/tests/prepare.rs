@@ -28,8 +28,12 @@ fn s(p: &Path) -> &str {
 /// 10-scale schedule costs seconds per image on a CPU.
 const FAST: &str = "1,2,3,4";
 
+/// The upstream-made VQ-VAE (`fixtures/var/vqvae.pth` at the repository root); panics naming
+/// the path when it is missing.
 fn vqvae() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/var/vqvae.pth")
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/var/vqvae.pth");
+    assert!(p.is_file(), "fixture missing: {}", p.display());
+    p
 }
 
 fn gen(dir: &Path, scenes: &str, tasks: &str, seed: &str) {

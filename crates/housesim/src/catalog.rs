@@ -7,8 +7,9 @@ use std::sync::OnceLock;
 
 use anyhow::Context;
 
-/// The embedded copy of `room_objects.json`.
-const ROOM_OBJECTS_JSON: &str = include_str!("../data/room_objects.json");
+/// The embedded copy of `room_objects.json` (the source the embedded houses draw from; the tiny
+/// tokenizer's corpus is generated from it too).
+pub const ROOM_OBJECTS_JSON: &str = include_str!("../data/room_objects.json");
 
 /// One room type of the benchmark with its object frequencies.
 #[derive(Debug, Clone)]

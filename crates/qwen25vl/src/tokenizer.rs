@@ -358,8 +358,9 @@ pub fn train_tiny_bpe(corpus: &[String], total_vocab: usize) -> anyhow::Result<Q
 }
 
 /// A deterministic LH-VLN-like training corpus for the tiny tokenizer: multi-stage instructions
-/// over the room types and objects of `room_objects.json` (the shared data file), navigation
-/// prompts, action words and reasoning phrases. `n` instructions are generated with `seed`.
+/// over the room types and objects of `room_objects.json` (the simulator's copy,
+/// `housesim::catalog::ROOM_OBJECTS_JSON`), navigation prompts, action words and reasoning
+/// phrases. `n` instructions are generated with `seed`.
 pub fn tiny_corpus(room_objects_json: &str, n: usize, seed: u64) -> anyhow::Result<Vec<String>> {
     let v: serde_json::Value =
         serde_json::from_str(room_objects_json).context("parsing room_objects.json")?;

@@ -1,4 +1,5 @@
-//! `model check` parity against transformers on the shared fixture and the crate's own fixtures.
+//! `model check` parity against transformers on the upstream-made fixture (`fixtures/qwen25vl_tiny`)
+//! and the crate's own fixtures.
 
 mod common;
 
@@ -15,8 +16,8 @@ fn run(dir: &std::path::Path) {
 }
 
 #[test]
-fn shared_tiny_fixture_passes() {
-    run(&common::shared_tiny());
+fn upstream_tiny_fixture_passes() {
+    run(&common::upstream_tiny());
 }
 
 #[test]

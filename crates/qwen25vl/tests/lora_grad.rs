@@ -1,4 +1,4 @@
-//! Training readiness on the tiny fixture model (`../shared/fixtures/qwen25vl_tiny`): with the
+//! Training readiness on the tiny fixture model (`fixtures/qwen25vl_tiny`): with the
 //! FantasyVLN vocabulary extension and LoRA on every language-model linear layer, the
 //! differentiable forward gives every LoRA factor and every new token row a non-zero gradient,
 //! and the gradients match central finite differences.
@@ -12,8 +12,10 @@ use qwen25vl::trainable::Trainable;
 use qwen25vl::vocab::{extend_tokenizer, ExtendedVocab, FantasyTokens};
 use qwen25vl::{ForwardInput, ForwardMode, Qwen25VL};
 
+mod common;
+
 fn fixture() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/qwen25vl_tiny")
+    common::upstream_tiny()
 }
 
 struct Setup {

@@ -11,8 +11,10 @@ use qwen25vl::peft::{self, PeftLayout, TokenRowsRef};
 use qwen25vl::vocab::{ExtendedVocab, TokenRows, VAR_TOKEN_COUNT};
 use qwen25vl::{ForwardInput, ForwardMode, Qwen25VL};
 
+mod common;
+
 fn fixture_model() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/qwen25vl_tiny")
+    common::upstream_tiny()
 }
 
 fn roundtrip_dir() -> PathBuf {
@@ -355,7 +357,7 @@ fn export_fantasyvln_adapter() {
         &mut model,
         &cfg,
         Some(&vocab),
-        "../shared/fixtures/qwen25vl_tiny",
+        "fixtures/qwen25vl_tiny",
         PeftLayout::Nested,
     )
     .unwrap();

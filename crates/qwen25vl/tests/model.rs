@@ -22,7 +22,7 @@ struct Fx {
 }
 
 fn fixture() -> Fx {
-    let dir = common::shared_tiny();
+    let dir = common::upstream_tiny();
     let e = candle_core::safetensors::load(dir.join("expected.safetensors"), &Device::Cpu).unwrap();
     let g = e["image_grid_thw"].to_vec2::<i64>().unwrap();
     Fx {
@@ -69,7 +69,7 @@ fn copy_fixture(
     rename: impl Fn(&str) -> Option<String>,
     edit: impl Fn(&mut HashMap<String, Tensor>),
 ) {
-    let dir = common::shared_tiny();
+    let dir = common::upstream_tiny();
     let w = candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).unwrap();
     let mut out: HashMap<String, Tensor> = w
         .into_iter()
@@ -82,7 +82,7 @@ fn copy_fixture(
 
 #[test]
 fn three_config_layouts_agree() {
-    let dir = common::shared_tiny();
+    let dir = common::upstream_tiny();
     let hub = Config::from_path(&dir.join("config.json")).unwrap();
     let v5 = Config::from_path(&dir.join("config.transformers5.json")).unwrap();
     // transformers 4.57 layout: nested text_config with rope_scaling, vision in_channels.
@@ -130,7 +130,7 @@ fn three_config_layouts_agree() {
 
 #[test]
 fn config_missing_field_is_named() {
-    let dir = common::shared_tiny();
+    let dir = common::upstream_tiny();
     let mut raw: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
     raw.as_object_mut().unwrap().remove("num_key_value_heads");
@@ -259,7 +259,7 @@ fn tied_lm_head_uses_embed_tokens() {
 #[test]
 fn half_precision_dtypes_track_f32() {
     let fx = fixture();
-    let dir = common::shared_tiny();
+    let dir = common::upstream_tiny();
     for dt in [DType::BF16, DType::F16] {
         let m = Qwen25VL::load(&dir, dt, &Device::Cpu).unwrap();
         let l = logits_of(&m, &fx, ForwardMode::Inference);
@@ -284,7 +284,7 @@ fn half_precision_dtypes_track_f32() {
 
 #[test]
 fn linears_visit_every_layer_with_hub_paths() {
-    let dir = common::shared_tiny();
+    let dir = common::upstream_tiny();
     let mut m = Qwen25VL::load(&dir, DType::F32, &Device::Cpu).unwrap();
     let names: Vec<String> = m.linears_mut().into_iter().map(|(k, _)| k).collect();
     // vision: patch_embed + 3 blocks x 5 + merger 2; text: 2 layers x 7; lm_head.
@@ -331,7 +331,7 @@ fn image_too_small_or_too_elongated_is_an_error() {
 
 #[test]
 fn rope_index_worked_example() {
-    let dir = common::shared_tiny();
+    let dir = common::upstream_tiny();
     let cfg = Config::from_path(&dir).unwrap();
     let mut ids = vec![1, 2, 3, cfg.vision_start_token_id];
     ids.extend(std::iter::repeat_n(cfg.image_token_id, 40));
@@ -352,7 +352,7 @@ fn rope_index_worked_example() {
 
 #[test]
 fn window_layout_dedups_empty_windows() {
-    let dir = common::shared_tiny();
+    let dir = common::upstream_tiny();
     let mut cfg = Config::from_path(&dir).unwrap().vision;
     cfg.window_size = 112;
     let l = window_layout(&[[1, 10, 16]], &cfg);
@@ -368,7 +368,7 @@ fn window_layout_dedups_empty_windows() {
 #[test]
 fn kv_cache_prefix_reuse_matches_full_forward() {
     let fx = fixture();
-    let m = Qwen25VL::load(&common::shared_tiny(), DType::F32, &Device::Cpu).unwrap();
+    let m = Qwen25VL::load(&common::upstream_tiny(), DType::F32, &Device::Cpu).unwrap();
     let emb = m
         .encode_images(&fx.pv, &fx.grids, ForwardMode::Inference)
         .unwrap();
@@ -450,7 +450,7 @@ fn kv_cache_prefix_reuse_matches_full_forward() {
 #[test]
 fn constrained_and_sampled_generation() {
     let fx = fixture();
-    let m = Qwen25VL::load(&common::shared_tiny(), DType::F32, &Device::Cpu).unwrap();
+    let m = Qwen25VL::load(&common::upstream_tiny(), DType::F32, &Device::Cpu).unwrap();
     let emb = m
         .encode_images(&fx.pv, &fx.grids, ForwardMode::Inference)
         .unwrap();
@@ -547,7 +547,7 @@ fn constrained_and_sampled_generation() {
 #[test]
 fn differentiable_forward_matches_and_carries_gradients() {
     let fx = fixture();
-    let mut m = Qwen25VL::load(&common::shared_tiny(), DType::F32, &Device::Cpu).unwrap();
+    let mut m = Qwen25VL::load(&common::upstream_tiny(), DType::F32, &Device::Cpu).unwrap();
     let inf = logits_of(&m, &fx, ForwardMode::Inference);
     let dif = logits_of(&m, &fx, ForwardMode::Differentiable);
     assert!(max_diff(&inf, &dif) <= 1e-5);
@@ -580,7 +580,7 @@ fn differentiable_forward_matches_and_carries_gradients() {
 
 #[test]
 fn random_init_builds_bench_shape() {
-    let cfg = Config::from_path(&common::shared_tiny()).unwrap();
+    let cfg = Config::from_path(&common::upstream_tiny()).unwrap();
     let m = Qwen25VL::random(&cfg, 1, DType::F32, &Device::Cpu).unwrap();
     let shape = qwen25vl::bench::BenchShape {
         text_before: 5,
@@ -597,7 +597,7 @@ fn random_init_builds_bench_shape() {
 
 #[test]
 fn chunked_causal_attention_matches_the_plain_path() {
-    let m = Qwen25VL::load(&common::shared_tiny(), DType::F32, &Device::Cpu).unwrap();
+    let m = Qwen25VL::load(&common::upstream_tiny(), DType::F32, &Device::Cpu).unwrap();
     let n = 2 * qwen25vl::text::CAUSAL_CHUNK + 137;
     let ids: Vec<u32> = (0..n).map(|i| ((i * 37 + 11) % 590) as u32).collect();
     let ids_t = Tensor::from_vec(ids.clone(), (1, n), &Device::Cpu).unwrap();

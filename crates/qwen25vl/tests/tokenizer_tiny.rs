@@ -3,8 +3,6 @@
 //! Regenerate the asset with
 //! `cargo test -p qwen25vl --test tokenizer_tiny -- --ignored regenerate_tiny_tokenizer`.
 
-use std::path::PathBuf;
-
 use qwen25vl::tokenizer::{self, QwenTokenizer, TINY_SPECIAL_ORDER, TINY_VOCAB_SIZE};
 
 /// Instructions generated for the corpus.
@@ -12,14 +10,12 @@ const CORPUS_SIZE: usize = 4000;
 /// Seed of the corpus generator.
 const CORPUS_SEED: u64 = 20260113;
 
-fn shared() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared")
-}
+mod common;
 
 fn train() -> QwenTokenizer {
-    let path = shared().join("data/room_objects.json");
-    let json = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let corpus = tokenizer::tiny_corpus(&json, CORPUS_SIZE, CORPUS_SEED).unwrap();
+    let corpus =
+        tokenizer::tiny_corpus(housesim::catalog::ROOM_OBJECTS_JSON, CORPUS_SIZE, CORPUS_SEED)
+            .unwrap();
     tokenizer::train_tiny_bpe(&corpus, TINY_VOCAB_SIZE).unwrap()
 }
 
@@ -50,7 +46,7 @@ fn tiny_tokenizer_special_ids_match_the_fixture_config() {
     for (k, t) in TINY_SPECIAL_ORDER.iter().enumerate() {
         assert_eq!(tok.token_to_id(t), Some((base + k) as u32), "{t}");
     }
-    let cfg_path = shared().join("fixtures/qwen25vl_tiny/config.json");
+    let cfg_path = common::upstream_tiny().join("config.json");
     let cfg: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(cfg_path).unwrap()).unwrap();
     let id = |k: &str| cfg[k].as_u64().unwrap() as u32;

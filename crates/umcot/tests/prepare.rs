@@ -163,8 +163,12 @@ fn check_record(r: &SwiftRecord, e: &Expected, var_tokens: usize, base_history: 
     }
 }
 
+/// The upstream-made VQ-VAE (`fixtures/var/vqvae.pth` at the repository root: VAR's 10-scale
+/// schedule, 512 codes); panics naming the path when it is missing.
 fn fixture_vqvae() -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/var/vqvae.pth")
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/var/vqvae.pth");
+    assert!(p.is_file(), "fixture missing: {}", p.display());
+    p
 }
 
 #[test]

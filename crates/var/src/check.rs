@@ -1,5 +1,5 @@
-//! Parity check against a reference fixture (the file set of `shared/fixtures/var/`):
-//! recomputes every tensor of `expected.safetensors` and compares it with a stated tolerance.
+//! Parity check against a reference fixture (the file set of `fixtures/var/` at the repository
+//! root): recomputes every tensor of `expected.safetensors` and compares it with a stated tolerance.
 //!
 //! Tolerances: token indices equal at scales 1-4 and >= 99% equal overall; f32 tensors within
 //! `1e-4·max(1, max|expected|)`; images within 2/255 (on the [0,1] scale; [-1,1] images are

@@ -1,12 +1,18 @@
-//! `var check` parity against reference fixtures made by the upstream PyTorch code: the shared
-//! fixture (when the shared folder is present next to the checkout) and the committed small
-//! fixtures of other shapes and seeds (`tests/fixtures/*`, made by `tools/var_fixtures`).
+//! `var check` parity against reference fixtures made by the upstream PyTorch code: the
+//! upstream-made fixture at the repository root (`fixtures/var`, VAR's default 10 scales) and the
+//! committed small fixtures of other shapes and seeds (`tests/fixtures/*`, made by
+//! `tools/var_fixtures`). A missing fixture fails the test, naming the path.
 
 use candle_core::Device;
 use std::path::{Path, PathBuf};
 use var::check::{run_check, CheckInputs};
 
 fn assert_pass(dir: &Path) {
+    assert!(
+        dir.join("expected.safetensors").is_file(),
+        "fixture missing: {}",
+        dir.display()
+    );
     let report = run_check(&CheckInputs::from_dir(dir), &Device::Cpu).expect("check runs");
     for l in &report.lines {
         eprintln!("{l}");
@@ -38,16 +44,8 @@ fn fixtures() -> PathBuf {
 }
 
 #[test]
-fn check_passes_on_the_shared_fixture() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/var");
-    if !dir.join("expected.safetensors").is_file() {
-        eprintln!(
-            "shared fixture not present at {}; the committed fixtures below cover the check",
-            dir.display()
-        );
-        return;
-    }
-    assert_pass(&dir);
+fn check_passes_on_the_upstream_fixture() {
+    assert_pass(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/var"));
 }
 
 #[test]

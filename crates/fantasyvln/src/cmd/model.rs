@@ -13,7 +13,8 @@ pub enum Cmd {
     /// Compare preprocessing, positions, image embeddings, logits and greedy ids with a fixture
     /// directory (config.json, model.safetensors, image*.png, expected.safetensors).
     Check {
-        /// The fixture directory.
+        /// The fixture directory (no default: it holds the model too; the repository's
+        /// `fixtures/qwen25vl_tiny` is the one made by transformers).
         #[arg(long)]
         model_dir: PathBuf,
     },
@@ -132,15 +133,22 @@ mod tests {
     use super::*;
     use std::path::Path;
 
-    fn shared_tiny() -> PathBuf {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/qwen25vl_tiny")
+    /// The upstream-made fixture at the repository root; panics naming the path when missing.
+    fn upstream_tiny() -> PathBuf {
+        let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/qwen25vl_tiny");
+        assert!(
+            p.join("expected.safetensors").is_file(),
+            "fixture missing: {}",
+            p.display()
+        );
+        p
     }
 
     #[test]
-    fn check_passes_on_the_shared_fixture_and_fails_on_a_corrupted_one() {
+    fn check_passes_on_the_upstream_fixture_and_fails_on_a_corrupted_one() {
         assert_eq!(
             run(Cmd::Check {
-                model_dir: shared_tiny()
+                model_dir: upstream_tiny()
             })
             .unwrap(),
             0
@@ -153,10 +161,10 @@ mod tests {
             "image0.png",
             "image1.png",
         ] {
-            std::fs::copy(shared_tiny().join(f), t.path().join(f)).unwrap();
+            std::fs::copy(upstream_tiny().join(f), t.path().join(f)).unwrap();
         }
         let mut exp = candle_core::safetensors::load(
-            shared_tiny().join("expected.safetensors"),
+            upstream_tiny().join("expected.safetensors"),
             &Device::Cpu,
         )
         .unwrap();
@@ -192,7 +200,7 @@ mod tests {
         assert!(e.contains("/nonexistent/fixture"), "{e}");
         let bench = |random_init: bool, dtype: &str| Cmd::Bench {
             model_dir: None,
-            config: Some(shared_tiny()),
+            config: Some(upstream_tiny()),
             random_init,
             images: 1,
             image_side: 56,

@@ -3,30 +3,27 @@
 
 use std::path::PathBuf;
 
-/// `shared/fixtures/qwen25vl_tiny` next to the repository (override with `FANTASYVLN_SHARED`).
-pub fn shared_tiny() -> PathBuf {
-    let shared = std::env::var("FANTASYVLN_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|_| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared"));
-    let p = shared.join("fixtures/qwen25vl_tiny");
+/// The upstream-made tiny fixture committed at the repository root (`fixtures/qwen25vl_tiny`,
+/// see `fixtures/README.md`); panics naming the path when it is missing.
+pub fn upstream_tiny() -> PathBuf {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/qwen25vl_tiny");
     assert!(
-        p.join("expected.safetensors").exists(),
-        "fixture missing: {} (set FANTASYVLN_SHARED)",
+        p.join("expected.safetensors").is_file(),
+        "fixture missing: {}",
         p.display()
     );
     p
 }
 
-/// The fixtures committed with this crate.
+/// The fixtures committed with this crate (`tests/fixtures/*`, made by `tools/qwen25vl_fixtures`);
+/// panics naming the folder when it cannot be read.
 pub fn own_fixtures() -> Vec<PathBuf> {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
     let mut v: Vec<PathBuf> = std::fs::read_dir(&root)
-        .map(|rd| {
-            rd.filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.join("expected.safetensors").exists())
-                .collect()
-        })
-        .unwrap_or_default();
+        .unwrap_or_else(|e| panic!("fixtures missing: {}: {e}", root.display()))
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("expected.safetensors").exists())
+        .collect();
     v.sort();
     v
 }
