@@ -55,6 +55,7 @@ fn quickstart_names_a_bad_setting_before_generating_data() {
         ("--cot-every", "0", "cot_every"),
         ("--alignment", "best", "best"),
         ("--base", "/no/such/base", "--base /no/such/base"),
+        ("--vqvae", "/no/such/vqvae.pth", "/no/such/vqvae.pth"),
     ] {
         let arg = format!("{flag}={value}");
         let err = common::run_err(&["quickstart", "--out", o, &arg]);

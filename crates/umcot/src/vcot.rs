@@ -51,27 +51,43 @@ impl VqVaeEncoder {
         device: &candle_core::Device,
         patch_nums: &[usize],
     ) -> Result<VqVaeEncoder> {
-        if patch_nums.is_empty() || !VAR_PATCH_NUMS.starts_with(patch_nums) {
-            bail!("VAR scale schedule {patch_nums:?} is not a prefix of {VAR_PATCH_NUMS:?}");
-        }
+        let opts = load_options(patch_nums)?;
         let bytes = std::fs::read(path)
             .with_context(|| format!("reading the VAR tokenizer {}", path.display()))?;
-        let hash = hex::encode(<sha2::Sha256 as sha2::Digest>::digest(&bytes));
-        let opts = var::LoadOptions {
-            patch_nums: patch_nums.to_vec(),
-            ..Default::default()
-        };
         let vae = var::VqVae::load_with(path, device, &opts)
             .with_context(|| format!("loading the VAR tokenizer {}", path.display()))?;
+        Ok(Self::described(vae, path, &bytes))
+    }
+
+    /// Loads tokenizer weights held in memory as safetensors (e.g. built into a binary) with a
+    /// scale schedule as in [`VqVaeEncoder::load_with_schedule`]; `name` stands for the file in
+    /// errors and in the description (which also carries the SHA-256 of `bytes`).
+    pub fn from_safetensors_bytes(
+        bytes: &[u8],
+        name: &Path,
+        device: &candle_core::Device,
+        patch_nums: &[usize],
+    ) -> Result<VqVaeEncoder> {
+        let opts = load_options(patch_nums)?;
+        let vae = var::VqVae::load_safetensors_bytes(bytes, name, device, &opts)
+            .with_context(|| format!("loading the VAR tokenizer {}", name.display()))?;
+        Ok(Self::described(vae, name, bytes))
+    }
+
+    /// The encoder with its description: `name`, the first 16 hex of the SHA-256 of the
+    /// checkpoint's bytes, and the schedule when it is not VAR's full one.
+    fn described(vae: var::VqVae, name: &Path, bytes: &[u8]) -> VqVaeEncoder {
+        let hash = hex::encode(<sha2::Sha256 as sha2::Digest>::digest(bytes));
+        let patch_nums = &vae.cfg.patch_nums;
         let schedule = if patch_nums.len() == VAR_PATCH_NUMS.len() {
             String::new()
         } else {
             format!(", schedule {patch_nums:?}")
         };
-        Ok(VqVaeEncoder {
+        VqVaeEncoder {
+            describe: format!("{} (sha256 {}{schedule})", name.display(), &hash[..16]),
             vae,
-            describe: format!("{} (sha256 {}{schedule})", path.display(), &hash[..16]),
-        })
+        }
     }
 
     /// The tokenizer's input side (pixels).
@@ -100,6 +116,17 @@ impl FutureEncoder for VqVaeEncoder {
     fn describe(&self) -> String {
         self.describe.clone()
     }
+}
+
+/// Loading options for a scale schedule that must be a prefix of VAR's.
+fn load_options(patch_nums: &[usize]) -> Result<var::LoadOptions> {
+    if patch_nums.is_empty() || !VAR_PATCH_NUMS.starts_with(patch_nums) {
+        bail!("VAR scale schedule {patch_nums:?} is not a prefix of {VAR_PATCH_NUMS:?}");
+    }
+    Ok(var::LoadOptions {
+        patch_nums: patch_nums.to_vec(),
+        ..Default::default()
+    })
 }
 
 /// The scales kept for V-CoT (1-based, ascending).

@@ -5,12 +5,13 @@ use crate::config::{VqVaeConfig, DEFAULT_PATCH_NUMS};
 use crate::image_io::{images_to_tensor, preprocess, tensor_to_images, Preprocess};
 use crate::quant::Quantizer;
 use crate::vae::{conv, Decoder, Encoder};
-use crate::weights::read_checkpoint;
+use crate::weights::{read_checkpoint, read_safetensors_bytes};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Conv2d, VarBuilder};
 use image::RgbImage;
 use rayon::prelude::*;
+use std::collections::HashMap;
 use std::path::Path;
 
 /// Options for [`VqVae::load_with`].
@@ -81,7 +82,29 @@ impl VqVae {
     /// Loads a checkpoint with explicit options. The configuration is read from the tensor
     /// shapes; a missing key or a wrong shape is an error naming the key.
     pub fn load_with(path: &Path, device: &Device, opts: &LoadOptions) -> Result<VqVae> {
-        let mut map = read_checkpoint(path, DType::F32, device)?;
+        let map = read_checkpoint(path, DType::F32, device)?;
+        Self::from_tensors(map, path, device, opts)
+    }
+
+    /// Loads a safetensors checkpoint held in memory (e.g. built into a binary) with explicit
+    /// options; `name` stands for the file in error messages.
+    pub fn load_safetensors_bytes(
+        bytes: &[u8],
+        name: &Path,
+        device: &Device,
+        opts: &LoadOptions,
+    ) -> Result<VqVae> {
+        let map = read_safetensors_bytes(bytes, name, DType::F32, device)?;
+        Self::from_tensors(map, name, device, opts)
+    }
+
+    /// Builds the model from a checkpoint's tensors (`path` names it in errors).
+    fn from_tensors(
+        mut map: HashMap<String, Tensor>,
+        path: &Path,
+        device: &Device,
+        opts: &LoadOptions,
+    ) -> Result<VqVae> {
         let cfg = VqVaeConfig::from_checkpoint(&map, path, &opts.patch_nums, opts.quant_resi)?;
         map.remove("quantize.ema_vocab_hit_SV");
         let vb = VarBuilder::from_tensors(map, opts.dtype, device);

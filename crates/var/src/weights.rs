@@ -54,6 +54,32 @@ pub fn read_checkpoint(
             .into_iter()
             .collect(),
     };
+    converted(raw, path, dtype, device)
+}
+
+/// Reads every tensor of a safetensors checkpoint held in memory (e.g. one built into a binary);
+/// `name` stands for the file in error messages. Tensors are converted as by [`read_checkpoint`].
+pub fn read_safetensors_bytes(
+    bytes: &[u8],
+    name: &Path,
+    dtype: DType,
+    device: &Device,
+) -> Result<HashMap<String, Tensor>> {
+    let raw: Vec<(String, Tensor)> = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)
+        .with_context(|| format!("{}: cannot read safetensors", name.display()))?
+        .into_iter()
+        .collect();
+    converted(raw, name, dtype, device)
+}
+
+/// Float tensors to `dtype` on `device`, integer tensors moved as they are; an empty checkpoint
+/// is an error naming `path`.
+fn converted(
+    raw: Vec<(String, Tensor)>,
+    path: &Path,
+    dtype: DType,
+    device: &Device,
+) -> Result<HashMap<String, Tensor>> {
     if raw.is_empty() {
         bail!("{}: checkpoint holds no tensors", path.display());
     }

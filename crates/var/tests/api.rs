@@ -185,6 +185,23 @@ fn the_shipped_domain_tokenizer_loads_and_encodes_simulator_sized_views() {
         .flatten()
         .flatten()
         .all(|&id| (id as usize) < vae.cfg.vocab_size));
+    // The same checkpoint read from memory (as a binary that embeds it) gives the same tokens;
+    // bytes that are not safetensors are an error naming what stood for the file.
+    let bytes = std::fs::read(&p).unwrap();
+    let name = Path::new("built-in vqvae.safetensors");
+    let opts = var::LoadOptions::default();
+    let mem = VqVae::load_safetensors_bytes(&bytes, name, &Device::Cpu, &opts).unwrap();
+    assert_eq!(
+        mem.encode_images_with(&views, 4, Preprocess::Exact).unwrap(),
+        toks
+    );
+    let e = err_text(VqVae::load_safetensors_bytes(
+        b"not safetensors",
+        name,
+        &Device::Cpu,
+        &opts,
+    ));
+    assert!(e.contains("built-in vqvae.safetensors"), "{e}");
 }
 
 #[test]

@@ -14,8 +14,8 @@ use umcot::train::plots::read_metrics;
 use umcot::train::{train, Alignment, RunOptions};
 
 use super::quickstart::{
-    base_adapter, eval_agent, metric_table, policy_options, quickstart_config, DataPlan, Policy,
-    DOMAIN_VQVAE,
+    base_adapter, eval_agent, metric_table, policy_options, quickstart_config, vqvae_encoder,
+    DataPlan, Policy, VQVAE_HELP,
 };
 
 /// Arguments of `fantasyvln ablation`.
@@ -42,9 +42,8 @@ pub struct Args {
     /// Variants to run, comma-separated (default: all): non_cot_only, paper, none, mean.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
-    /// The VAR tokenizer for the V-CoT tokens.
-    #[arg(long, default_value = DOMAIN_VQVAE)]
-    vqvae: PathBuf,
+    #[arg(long, help = VQVAE_HELP)]
+    vqvae: Option<PathBuf>,
     /// House preset of the generated dataset: small, arena, studio or default.
     #[arg(long, default_value = "small")]
     preset: String,
@@ -118,7 +117,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         tasks_per_scene: args.tasks_per_scene,
         seed: args.seed,
         preset: args.preset.parse().context("--preset")?,
-        vqvae: &args.vqvae,
+        vqvae: &vqvae_encoder(args.vqvae.as_deref())?,
     };
     let options = policy_options(args.temperature, args.seed)?;
     let base = base_adapter(&args.base)?;

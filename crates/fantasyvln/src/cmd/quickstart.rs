@@ -18,11 +18,33 @@ use umcot::navmodel::ModelSpec;
 use umcot::policy::{PolicyAgent, PolicyOptions};
 use umcot::train::{train, Alignment, DataConfig, RunOptions, TrainConfig, TrainSettings};
 
-/// The domain VAR tokenizer shipped in the repository (trained on embedded-simulator views).
-pub const DOMAIN_VQVAE: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../assets/var_domain/vqvae.safetensors"
-);
+/// The domain VAR tokenizer shipped in the repository (trained on embedded-simulator views,
+/// `assets/var_domain/`), built into the binary so that an installed `fantasyvln` has it
+/// wherever it runs.
+pub const DOMAIN_VQVAE: &[u8] = include_bytes!("../../../../assets/var_domain/vqvae.safetensors");
+
+/// The name the built-in domain tokenizer goes by in messages and sample-store manifests.
+pub const DOMAIN_VQVAE_NAME: &str = "built-in assets/var_domain/vqvae.safetensors";
+
+/// The help text of the `--vqvae` flags that default to the built-in domain tokenizer.
+pub const VQVAE_HELP: &str = "The VAR tokenizer for the V-CoT tokens (.pth or .safetensors); \
+    default: the domain tokenizer built into this binary (assets/var_domain/vqvae.safetensors \
+    of the source tree it was built from)";
+
+/// The VAR tokenizer of `--vqvae` (VAR's full 10-scale schedule), or the built-in domain one
+/// when the flag is absent.
+pub fn vqvae_encoder(path: Option<&Path>) -> anyhow::Result<umcot::vcot::VqVaeEncoder> {
+    let cpu = candle_core::Device::Cpu;
+    match path {
+        Some(p) => umcot::vcot::VqVaeEncoder::load(p, &cpu),
+        None => umcot::vcot::VqVaeEncoder::from_safetensors_bytes(
+            DOMAIN_VQVAE,
+            Path::new(DOMAIN_VQVAE_NAME),
+            &cpu,
+            &umcot::vcot::VAR_PATCH_NUMS,
+        ),
+    }
+}
 
 /// The `--base` value: `none` (the random-init tiny model) or a `fantasyvln pretrain` output
 /// directory (its `base/`, or one of its checkpoints' `model/`).
@@ -65,9 +87,8 @@ pub struct Args {
     /// Training iterations.
     #[arg(long, default_value_t = 1000)]
     steps: usize,
-    /// The VAR tokenizer for the V-CoT tokens.
-    #[arg(long, default_value = DOMAIN_VQVAE)]
-    vqvae: PathBuf,
+    #[arg(long, help = VQVAE_HELP)]
+    vqvae: Option<PathBuf>,
     /// Alignment of the CoT branches: paper, mean or none.
     #[arg(long, default_value = "paper")]
     alignment: String,
@@ -111,7 +132,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         tasks_per_scene: args.tasks_per_scene,
         seed: args.seed,
         preset: args.preset.parse().context("--preset")?,
-        vqvae: &args.vqvae,
+        vqvae: &vqvae_encoder(args.vqvae.as_deref())?,
     };
     let options = policy_options(args.temperature, args.seed)?;
     let samples = args.out.join("samples");
@@ -199,8 +220,8 @@ pub struct DataPlan<'a> {
     pub seed: u64,
     /// House preset.
     pub preset: housesim::Preset,
-    /// The VAR tokenizer for the V-CoT tokens.
-    pub vqvae: &'a Path,
+    /// The VAR tokenizer for the V-CoT tokens (loaded before anything is written).
+    pub vqvae: &'a umcot::vcot::VqVaeEncoder,
 }
 
 impl DataPlan<'_> {
@@ -271,13 +292,13 @@ pub fn ensure_dataset(
     Ok(())
 }
 
-/// Prepares the train split's UM-CoT samples (template annotator, the VAR tokenizer `vqvae`,
+/// Prepares the train split's UM-CoT samples (template annotator, the VAR tokenizer `encoder`,
 /// 112-px images) into `samples` unless a complete store is there; an interrupted run resumes.
 pub fn ensure_samples(
     data: &Path,
     samples: &Path,
     seed: u64,
-    vqvae: &Path,
+    encoder: &umcot::vcot::VqVaeEncoder,
     progress: bool,
     say: &dyn Fn(String),
 ) -> anyhow::Result<()> {
@@ -296,8 +317,7 @@ pub fn ensure_samples(
     opts.seed = seed;
     opts.progress = progress;
     let annotator = umcot::annotate::template::TemplateAnnotator { seed };
-    let encoder = umcot::vcot::VqVaeEncoder::load(vqvae, &candle_core::Device::Cpu)?;
-    let rep = umcot::prepare::run(&opts, Some(&annotator), &encoder)?;
+    let rep = umcot::prepare::run(&opts, Some(&annotator), encoder)?;
     say(format!(
         "{} samples from {} trajectories",
         rep.samples, rep.trajectories
@@ -428,4 +448,34 @@ pub fn eval_agent(
         .cloned()
         .context("no LH episode in the test split")?;
     Ok((m, summary.aps()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use umcot::vcot::FutureEncoder;
+
+    #[test]
+    fn the_built_in_domain_tokenizer_is_the_shipped_asset() {
+        let built_in = vqvae_encoder(None).unwrap();
+        let asset = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../assets/var_domain/vqvae.safetensors");
+        let file = vqvae_encoder(Some(&asset)).unwrap();
+        let hash = |e: &umcot::vcot::VqVaeEncoder| {
+            let d = e.describe();
+            d[d.find("sha256 ").expect("a hash") + 7..].to_string()
+        };
+        assert!(
+            built_in.describe().starts_with(DOMAIN_VQVAE_NAME),
+            "{}",
+            built_in.describe()
+        );
+        assert_eq!(hash(&built_in), hash(&file));
+        assert_eq!(built_in.image_size(), file.image_size());
+        let Err(e) = vqvae_encoder(Some(Path::new("/no/such/vqvae.pth"))) else {
+            panic!("a missing --vqvae file loads");
+        };
+        let e = format!("{e:#}");
+        assert!(e.contains("/no/such/vqvae.pth"), "{e}");
+    }
 }
