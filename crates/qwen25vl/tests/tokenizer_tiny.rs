@@ -13,9 +13,12 @@ const CORPUS_SEED: u64 = 20260113;
 mod common;
 
 fn train() -> QwenTokenizer {
-    let corpus =
-        tokenizer::tiny_corpus(housesim::catalog::ROOM_OBJECTS_JSON, CORPUS_SIZE, CORPUS_SEED)
-            .unwrap();
+    let corpus = tokenizer::tiny_corpus(
+        housesim::catalog::ROOM_OBJECTS_JSON,
+        CORPUS_SIZE,
+        CORPUS_SEED,
+    )
+    .unwrap();
     tokenizer::train_tiny_bpe(&corpus, TINY_VOCAB_SIZE).unwrap()
 }
 

@@ -192,7 +192,8 @@ fn the_shipped_domain_tokenizer_loads_and_encodes_simulator_sized_views() {
     let opts = var::LoadOptions::default();
     let mem = VqVae::load_safetensors_bytes(&bytes, name, &Device::Cpu, &opts).unwrap();
     assert_eq!(
-        mem.encode_images_with(&views, 4, Preprocess::Exact).unwrap(),
+        mem.encode_images_with(&views, 4, Preprocess::Exact)
+            .unwrap(),
         toks
     );
     let e = err_text(VqVae::load_safetensors_bytes(

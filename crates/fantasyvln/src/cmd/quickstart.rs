@@ -458,8 +458,8 @@ mod tests {
     #[test]
     fn the_built_in_domain_tokenizer_is_the_shipped_asset() {
         let built_in = vqvae_encoder(None).unwrap();
-        let asset = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../assets/var_domain/vqvae.safetensors");
+        let asset =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/var_domain/vqvae.safetensors");
         let file = vqvae_encoder(Some(&asset)).unwrap();
         let hash = |e: &umcot::vcot::VqVaeEncoder| {
             let d = e.describe();
