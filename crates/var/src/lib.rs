@@ -9,6 +9,7 @@
 pub mod bench;
 pub mod check;
 pub mod config;
+pub mod conv;
 pub mod generate;
 pub mod image_io;
 pub mod quant;

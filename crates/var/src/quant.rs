@@ -2,10 +2,11 @@
 //! phi convs, plain L2 nearest neighbour, area down / bicubic up resampling at every scale.
 
 use crate::config::VqVaeConfig;
+use crate::conv::Conv2d;
 use crate::resample::Resamplers;
 use crate::vae::conv;
 use candle_core::{DType, Module, Result, Tensor};
-use candle_nn::{Conv2d, VarBuilder};
+use candle_nn::VarBuilder;
 
 /// `Phi`: `h·(1-r) + conv3x3(h)·r`.
 #[derive(Clone, Debug)]

@@ -5,8 +5,9 @@
 //! serves inference and the domain-tokenizer training.
 
 use crate::config::VqVaeConfig;
+use crate::conv::Conv2d;
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, GroupNorm, VarBuilder};
+use candle_nn::{Conv2dConfig, GroupNorm, VarBuilder};
 
 /// A `Conv2d` with the given kernel, stride and padding.
 pub fn conv(
@@ -22,7 +23,7 @@ pub fn conv(
         stride,
         ..Default::default()
     };
-    candle_nn::conv2d(cin, cout, k, cfg, vb)
+    Ok(Conv2d::new(candle_nn::conv2d(cin, cout, k, cfg, vb)?))
 }
 
 /// `Normalize(C)`: GroupNorm with 32 groups, eps 1e-6, affine.

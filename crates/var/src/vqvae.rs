@@ -2,13 +2,14 @@
 //! quantizer, `post_quant_conv`, decoder; and the batched image API used by the data pipeline.
 
 use crate::config::{VqVaeConfig, DEFAULT_PATCH_NUMS};
+use crate::conv::Conv2d;
 use crate::image_io::{images_to_tensor, preprocess, tensor_to_images, Preprocess};
 use crate::quant::Quantizer;
 use crate::vae::{conv, Decoder, Encoder};
 use crate::weights::{read_checkpoint, read_safetensors_bytes};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Conv2d, VarBuilder};
+use candle_nn::VarBuilder;
 use image::RgbImage;
 use rayon::prelude::*;
 use std::collections::HashMap;
