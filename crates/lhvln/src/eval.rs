@@ -92,7 +92,9 @@ fn start_pose(
 ///
 /// The agent sees the instruction (via `reset`), the three views and its pose, and its own count
 /// of stops; never its success. The record's extra fields hold `agent`, `start`, `actions`,
-/// `agent_seconds` and `aps`.
+/// `agent_seconds`, `aps`, and what a replay needs to retrace the episode: `start_pose`
+/// (`[x, y, z, yaw_deg]` after the random start's forward move) and `action_trace` (the actions
+/// taken, one [`Action::id`] digit each, e.g. `"2213"`).
 pub fn run_episode(
     env: &mut dyn Env,
     agent: &mut dyn Agent,
@@ -108,6 +110,7 @@ pub fn run_episode(
         env.apply(Action::MoveForward)?;
     }
     agent.reset(episode)?;
+    let start_pose = env.pose();
 
     let sd = opts.success_distance;
     let mut successes = vec![false; n];
@@ -122,6 +125,7 @@ pub fn run_episode(
     let mut step: i64 = 0;
     let mut stops = 0usize;
     let mut agent_time = Duration::ZERO;
+    let mut trace = String::new();
     let max = opts.max_steps as i64;
 
     loop {
@@ -135,6 +139,7 @@ pub fn run_episode(
         let t0 = Instant::now();
         let action = agent.act(&obs, stops, privileged)?;
         agent_time += t0.elapsed();
+        trace.push(char::from(b'0' + action.id() as u8));
 
         if action != Action::Stop {
             env.apply(action)?;
@@ -176,6 +181,12 @@ pub fn run_episode(
     extra.insert("agent".into(), agent.name().into());
     extra.insert("start".into(), start_kind.into());
     extra.insert("actions".into(), step.into());
+    let [x, y, z] = start_pose.position;
+    extra.insert(
+        "start_pose".into(),
+        serde_json::json!([x, y, z, start_pose.yaw_deg]),
+    );
+    extra.insert("action_trace".into(), trace.into());
     extra.insert("agent_seconds".into(), secs.into());
     if secs > 0.0 {
         extra.insert("aps".into(), (step as f64 / secs).into());
@@ -192,6 +203,44 @@ pub fn run_episode(
         gt_path,
         extra,
     })
+}
+
+/// What a record says about how to retrace its episode: the start pose and the actions taken
+/// (the `start_pose` and `action_trace` fields [`run_episode`] writes). `None` when the record
+/// has neither (written before they were recorded); a malformed field is an error naming it.
+pub fn recorded_trace(r: &EpisodeRecord) -> anyhow::Result<Option<(Pose, Vec<Action>)>> {
+    let (Some(pose), Some(trace)) = (r.extra.get("start_pose"), r.extra.get("action_trace"))
+    else {
+        return Ok(None);
+    };
+    let bad = || format!("episode {:?}: field \"start_pose\" = {pose}", r.episode);
+    let p = pose.as_array().with_context(bad)?;
+    anyhow::ensure!(p.len() == 4, "{}: expected [x, y, z, yaw_deg]", bad());
+    let num = |v: &serde_json::Value| v.as_f64().with_context(bad);
+    let start = Pose {
+        position: [num(&p[0])?, num(&p[1])?, num(&p[2])?],
+        yaw_deg: num(&p[3])? as i32,
+    };
+    let trace = trace.as_str().with_context(|| {
+        format!(
+            "episode {:?}: field \"action_trace\" = {trace} is not a string",
+            r.episode
+        )
+    })?;
+    let actions = trace
+        .chars()
+        .map(|c| {
+            c.to_digit(10)
+                .and_then(|d| Action::from_id(d as usize))
+                .with_context(|| {
+                    format!(
+                        "episode {:?}: field \"action_trace\" holds {c:?}, not an action id 0-3",
+                        r.episode
+                    )
+                })
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(Some((start, actions)))
 }
 
 /// Totals of an evaluation run.

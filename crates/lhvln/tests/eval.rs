@@ -4,7 +4,7 @@
 use std::sync::{Arc, Mutex};
 
 use lhvln::agents::{make_agent, ReplayAgent};
-use lhvln::eval::{evaluate, run_episode, EvalOptions, StartMode};
+use lhvln::eval::{evaluate, recorded_trace, run_episode, EvalOptions, StartMode};
 use lhvln::metrics::{compute_buckets, IsrMode};
 use lhvln::{
     Action, Agent, Env, Episode, EpisodeKind, Observation, Pose, Privileged, Robot, Target, Views,
@@ -375,6 +375,48 @@ fn random_start_takes_one_forward_and_is_seeded() {
     assert_eq!(a.navigation_steps, b.navigation_steps);
     assert_eq!(a.navigation_errors, b.navigation_errors);
     assert_eq!(a.gt_path, b.gt_path);
+}
+
+/// The record's `start_pose` and `action_trace` retrace the episode: replayed on a fresh env they
+/// give the same moves and the same distance at the end (a random start, so the pose is the one
+/// after the start's forward move).
+#[test]
+fn recorded_trace_retraces_the_episode() {
+    let ep = episode("ep_t", &["bed", "towel"], [2.0, 2.0], 180);
+    let opts = EvalOptions {
+        start: StartMode::Random { seed: 5 },
+        max_steps: 40,
+        ..EvalOptions::default()
+    };
+    let mut env = RoomEnv::new();
+    let mut agent = make_agent("random", 9).unwrap();
+    let r = run_episode(&mut env, agent.as_mut(), &ep, &opts).unwrap();
+    let (start, actions) = recorded_trace(&r).unwrap().expect("the loop records a trace");
+    assert_eq!(actions.len() as i64, r.extra["actions"].as_i64().unwrap());
+    let mut again = RoomEnv::new();
+    again.reset(&ep, start).unwrap();
+    let mut stage = 0;
+    for &a in &actions {
+        if a == Stop {
+            stage += 1;
+        } else {
+            again.apply(a).unwrap();
+        }
+    }
+    assert_eq!(again.applied, env.applied[1..], "moves after the start's forward");
+    let last = stage.min(ep.targets.len() - 1);
+    assert_eq!(
+        again.distance_to_target(last).unwrap(),
+        *r.navigation_errors.last().unwrap()
+    );
+
+    let mut old = r.clone();
+    old.extra.remove("action_trace");
+    assert!(recorded_trace(&old).unwrap().is_none());
+    let mut bad = r.clone();
+    bad.extra.insert("action_trace".into(), "21x".into());
+    let e = format!("{:#}", recorded_trace(&bad).unwrap_err());
+    assert!(e.contains("action_trace") && e.contains("'x'"), "{e}");
 }
 
 #[test]
