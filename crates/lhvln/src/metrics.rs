@@ -432,8 +432,9 @@ pub fn compute_buckets(
         .collect()
 }
 
-/// Display order of buckets: `result`, subtask counts ascending, `spot`, `stretch`, `step`, rest.
-fn bucket_rank(name: &str) -> (u32, u64, String) {
+/// Display order of buckets: `result`, subtask counts ascending, `spot`, `stretch`, `step`, rest
+/// (sort by this key).
+pub fn bucket_rank(name: &str) -> (u32, u64, String) {
     match name {
         "result" => (0, 0, String::new()),
         "spot" => (2, 0, String::new()),
