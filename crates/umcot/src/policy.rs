@@ -7,7 +7,9 @@
 //! `<think></think><var></var><answer>` is fed and decoding is constrained to the action tokens;
 //! an explicit CoT mode generates its reasoning freely and the actions are parsed from its
 //! `<answer>`: when none parses, the episode record says so and the agent takes `stop` (no random
-//! fallback). Frame embeddings are cached, so a step encodes only its new views.
+//! fallback); every such answer goes into the record's `cot_calls` (`[{"step", "text"}]`, the
+//! text cut at [`MAX_CALL_TEXT`] characters) for `fantasyvln report`. Frame embeddings are
+//! cached, so a step encodes only its new views.
 
 use std::collections::VecDeque;
 use std::path::Path;
@@ -24,6 +26,9 @@ use crate::navmodel::NavModel;
 use crate::prompt::{
     build_user_prompt, parse_actions, Mode, PromptInput, MAX_HISTORY, WINDOW_SIZE,
 };
+
+/// Characters of one explicit-CoT answer kept in the episode record's `cot_calls`.
+pub const MAX_CALL_TEXT: usize = 4000;
 
 /// Settings of a [`PolicyAgent`].
 #[derive(Debug, Clone, Copy)]
@@ -83,6 +88,12 @@ pub struct PolicyAgent {
     parse_failures: usize,
     model_seconds: f64,
     last_text: Option<String>,
+    /// Actions taken in the episode so far (the step index of the next call).
+    steps: usize,
+    /// The text of the latest explicit-CoT answer, until `act` files it.
+    answer_text: Option<String>,
+    /// `(step, answer)` of every explicit-CoT call of the episode.
+    cot_calls: Vec<(usize, String)>,
 }
 
 impl PolicyAgent {
@@ -113,6 +124,9 @@ impl PolicyAgent {
             parse_failures: 0,
             model_seconds: 0.0,
             last_text: None,
+            steps: 0,
+            answer_text: None,
+            cot_calls: Vec::new(),
         }
     }
 
@@ -148,6 +162,7 @@ impl PolicyAgent {
         }
         let t0 = Instant::now();
         let actions = self.decide(views, stops)?;
+        self.answer_text = None;
         Ok((t0.elapsed().as_secs_f64(), actions))
     }
 
@@ -230,8 +245,9 @@ impl PolicyAgent {
             let text = self.nav.tokenizer.decode(&out, false)?;
             let acts = parse_actions(&text, WINDOW_SIZE);
             if acts.is_empty() {
-                self.last_text = Some(text);
+                self.last_text = Some(text.clone());
             }
+            self.answer_text = Some(text);
             acts
         };
         self.model_seconds += t0.elapsed().as_secs_f64();
@@ -255,6 +271,9 @@ impl Agent for PolicyAgent {
         self.parse_failures = 0;
         self.model_seconds = 0.0;
         self.last_text = None;
+        self.steps = 0;
+        self.answer_text = None;
+        self.cot_calls.clear();
         self.nav.clear_cache();
         Ok(())
     }
@@ -281,6 +300,9 @@ impl Agent for PolicyAgent {
             Some(a) => a,
             None => {
                 let mut chunk = self.decide(&obs.views, stops_so_far)?;
+                if let Some(text) = self.answer_text.take() {
+                    self.cot_calls.push((self.steps, text));
+                }
                 if let Some(k) = chunk.iter().position(|&a| a == Action::Stop) {
                     chunk.truncate(k + 1);
                 }
@@ -294,6 +316,7 @@ impl Agent for PolicyAgent {
             }
         };
         self.last_action = Some(action);
+        self.steps += 1;
         Ok(action)
     }
 
@@ -302,6 +325,17 @@ impl Agent for PolicyAgent {
         m.insert("mode".into(), self.opts.mode.name().into());
         m.insert("model_calls".into(), self.calls.into());
         m.insert("model_seconds".into(), self.model_seconds.into());
+        if !self.cot_calls.is_empty() {
+            let calls: Vec<serde_json::Value> = self
+                .cot_calls
+                .iter()
+                .map(|(step, text)| {
+                    let text: String = text.chars().take(MAX_CALL_TEXT).collect();
+                    serde_json::json!({ "step": step, "text": text })
+                })
+                .collect();
+            m.insert("cot_calls".into(), calls.into());
+        }
         if self.parse_failures > 0 {
             m.insert("parse_failures".into(), self.parse_failures.into());
             if let Some(t) = &self.last_text {
@@ -312,5 +346,71 @@ impl Agent for PolicyAgent {
             }
         }
         m
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::navmodel::ModelSpec;
+
+    /// An explicit-CoT agent files every call's answer with the step it was made at; a non-CoT
+    /// agent files none.
+    #[test]
+    fn cot_calls_are_recorded_with_their_step() -> Result<()> {
+        let spec = ModelSpec {
+            image_side: 28,
+            ..ModelSpec::tiny(0)
+        };
+        let episode = Episode {
+            id: "e".into(),
+            kind: lhvln::EpisodeKind::Lh,
+            robot: lhvln::Robot::Spot,
+            scene: "00001-x".into(),
+            instruction: "Go to the sofa in the living room".into(),
+            targets: vec![],
+            gt_step: vec![],
+            start: None,
+            expert_actions: None,
+            task_dir: None,
+        };
+        let frame = |c: u8| RgbImage::from_pixel(28, 28, image::Rgb([c, 90, 200 - c]));
+        let obs = Observation {
+            views: Arc::new(lhvln::Views {
+                left: frame(10),
+                front: frame(80),
+                right: frame(150),
+            }),
+            pose: lhvln::Pose {
+                position: [0.0; 3],
+                yaw_deg: 180,
+            },
+        };
+        for mode in [Mode::TCot, Mode::NonCot] {
+            let nav = NavModel::new(&spec, &Device::Cpu)?;
+            let opts = PolicyOptions {
+                mode,
+                max_cot_tokens: 6,
+                ..Default::default()
+            };
+            let mut agent = PolicyAgent::new(nav, opts);
+            agent.reset(&episode)?;
+            for _ in 0..3 {
+                agent.act(&obs, 0, None)?;
+            }
+            let notes = agent.episode_notes();
+            let calls = notes.get("cot_calls").and_then(|c| c.as_array());
+            if mode == Mode::NonCot {
+                assert!(calls.is_none(), "{notes:?}");
+                continue;
+            }
+            let calls = calls.expect("a CoT agent records its calls");
+            assert_eq!(calls.len() as u64, notes["model_calls"].as_u64().unwrap());
+            assert_eq!(calls[0]["step"], 0);
+            assert!(calls[0]["text"].is_string(), "{calls:?}");
+            agent.reset(&episode)?;
+            assert!(agent.episode_notes().get("cot_calls").is_none());
+        }
+        Ok(())
     }
 }
