@@ -26,6 +26,8 @@ struct Spec {
     top: &'static [(&'static str, &'static str)],
     per_mode: Option<&'static str>,
     log_y: bool,
+    /// A rate in [0, 1] (drawn on that range).
+    rate: bool,
 }
 
 const SPECS: &[Spec] = &[
@@ -35,6 +37,7 @@ const SPECS: &[Spec] = &[
         top: &[("loss", "total")],
         per_mode: Some("loss"),
         log_y: true,
+        rate: false,
     },
     Spec {
         title: "action-token accuracy",
@@ -42,6 +45,7 @@ const SPECS: &[Spec] = &[
         top: &[],
         per_mode: Some("action_acc"),
         log_y: false,
+        rate: true,
     },
     Spec {
         title: "stop recall (stop targets predicted stop)",
@@ -49,6 +53,7 @@ const SPECS: &[Spec] = &[
         top: &[],
         per_mode: Some("stop_recall"),
         log_y: false,
+        rate: true,
     },
     Spec {
         title: "alignment term (soft CE to non-CoT targets)",
@@ -56,6 +61,7 @@ const SPECS: &[Spec] = &[
         top: &[("align", "mean")],
         per_mode: Some("align"),
         log_y: false,
+        rate: false,
     },
     Spec {
         title: "alignment KL(non-CoT || CoT branch)",
@@ -63,6 +69,7 @@ const SPECS: &[Spec] = &[
         top: &[("align_kl", "mean")],
         per_mode: Some("align_kl"),
         log_y: false,
+        rate: false,
     },
     Spec {
         title: "learning rate",
@@ -70,6 +77,7 @@ const SPECS: &[Spec] = &[
         top: &[("lr", "lr")],
         per_mode: None,
         log_y: false,
+        rate: false,
     },
     Spec {
         title: "throughput",
@@ -77,6 +85,7 @@ const SPECS: &[Spec] = &[
         top: &[("samples_per_s", "samples/s")],
         per_mode: None,
         log_y: false,
+        rate: false,
     },
 ];
 
@@ -178,6 +187,7 @@ pub fn charts(recs: &[Value]) -> (Vec<LineChart>, Vec<&'static str>) {
         }
         c.log_y = spec.log_y;
         c.y_from_zero = !spec.log_y;
+        c.y_fixed = spec.rate.then_some((0.0, 1.0));
         if c.has_data() {
             drawn.push(c);
         } else {

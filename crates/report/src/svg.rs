@@ -44,6 +44,8 @@ pub struct LineChart {
     pub log_y: bool,
     /// Start the (linear) y axis at 0 even when every value is above it.
     pub y_from_zero: bool,
+    /// A fixed (linear) y range, e.g. `(0, 1)` for rates; values outside it are not expected.
+    pub y_fixed: Option<(f64, f64)>,
     /// Vertical markers.
     pub markers: Vec<Marker>,
     /// Horizontal dashed rules `(y, label)`.
@@ -140,9 +142,12 @@ impl LineChart {
             .chain(self.rules.iter().map(|r| r.0))
             .chain(self.markers.iter().filter_map(|m| m.y))
             .filter(|&y| !self.log_y || y > 0.0);
-        let (mut y0, y1) = min_max(ys);
+        let (mut y0, mut y1) = min_max(ys);
         if self.y_from_zero && !self.log_y && y0 > 0.0 {
             y0 = 0.0;
+        }
+        if let (Some((a, b)), false) = (self.y_fixed, self.log_y) {
+            (y0, y1) = (a.min(y0), b.max(y1));
         }
         let xt = nice_ticks(x0, x1, 6);
         let yt = if self.log_y {
