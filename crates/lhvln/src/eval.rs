@@ -209,8 +209,7 @@ pub fn run_episode(
 /// (the `start_pose` and `action_trace` fields [`run_episode`] writes). `None` when the record
 /// has neither (written before they were recorded); a malformed field is an error naming it.
 pub fn recorded_trace(r: &EpisodeRecord) -> anyhow::Result<Option<(Pose, Vec<Action>)>> {
-    let (Some(pose), Some(trace)) = (r.extra.get("start_pose"), r.extra.get("action_trace"))
-    else {
+    let (Some(pose), Some(trace)) = (r.extra.get("start_pose"), r.extra.get("action_trace")) else {
         return Ok(None);
     };
     let bad = || format!("episode {:?}: field \"start_pose\" = {pose}", r.episode);

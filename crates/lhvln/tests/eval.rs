@@ -391,7 +391,9 @@ fn recorded_trace_retraces_the_episode() {
     let mut env = RoomEnv::new();
     let mut agent = make_agent("random", 9).unwrap();
     let r = run_episode(&mut env, agent.as_mut(), &ep, &opts).unwrap();
-    let (start, actions) = recorded_trace(&r).unwrap().expect("the loop records a trace");
+    let (start, actions) = recorded_trace(&r)
+        .unwrap()
+        .expect("the loop records a trace");
     assert_eq!(actions.len() as i64, r.extra["actions"].as_i64().unwrap());
     let mut again = RoomEnv::new();
     again.reset(&ep, start).unwrap();
@@ -403,7 +405,11 @@ fn recorded_trace_retraces_the_episode() {
             again.apply(a).unwrap();
         }
     }
-    assert_eq!(again.applied, env.applied[1..], "moves after the start's forward");
+    assert_eq!(
+        again.applied,
+        env.applied[1..],
+        "moves after the start's forward"
+    );
     let last = stage.min(ep.targets.len() - 1);
     assert_eq!(
         again.distance_to_target(last).unwrap(),
