@@ -42,6 +42,9 @@ enum Command {
     Train(cmd::train::Args),
     /// Table 3 on the embedded benchmark: non-CoT only vs four modes, aligned vs not.
     Ablation(cmd::ablation::Args),
+    /// A run and its episodes as one self-contained HTML page: metric tables, training curves,
+    /// per-episode maps, views, stops and reasoning.
+    Report(cmd::report::Args),
     /// Qwen2.5-VL: check parity against a fixture, benchmark.
     Model {
         #[command(subcommand)]
@@ -75,6 +78,7 @@ fn main() {
         Command::Pretrain(args) => cmd::pretrain::run(args),
         Command::Train(args) => cmd::train::run(args),
         Command::Quickstart(args) => cmd::quickstart::run(args),
+        Command::Report(args) => cmd::report::run(args),
     };
     match result {
         Ok(code) => std::process::exit(code),

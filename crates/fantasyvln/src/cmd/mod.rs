@@ -9,6 +9,7 @@ pub mod policy;
 pub mod prepare;
 pub mod pretrain;
 pub mod quickstart;
+pub mod report;
 pub mod sim;
 pub mod train;
 pub mod var;
