@@ -133,8 +133,10 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     }
     let mut table = Vec::new();
     let mut rows = Vec::new();
+    let (mut results, mut runs) = (Vec::new(), Vec::new());
     for name in ["random", "forward", "oracle"] {
         let out = args.out.join(format!("results_{name}.jsonl"));
+        results.push(out.clone());
         let baseline = Policy {
             model_dir: &args.out,
             options,
@@ -182,6 +184,8 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             episodes.len()
         ));
         let out = args.out.join(format!("results_{}.jsonl", v.name));
+        results.push(out.clone());
+        runs.push(cfg.train.out.clone());
         let policy = Policy {
             model_dir: &model_dir,
             options,
@@ -249,5 +253,13 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     )?;
     print!("{md}");
     say(format!("wrote {}", args.out.join("ablation.md").display()));
+    let summary = json!({ "variants": rows });
+    let files = super::report::ReportFiles {
+        runs: &runs,
+        results: &results,
+        data: Some(&data),
+        summary: Some((&summary, &args.out.join("ablation.json"))),
+    };
+    super::report::report_at_end(&args.out, &files, "fantasyvln ablation", false)?;
     Ok(0)
 }

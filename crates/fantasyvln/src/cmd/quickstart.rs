@@ -157,6 +157,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     let episodes = dataset.episodes(Split::Test, false)?;
     let mut agents = BTreeMap::new();
     let mut table = Vec::new();
+    let mut results = Vec::new();
     for name in ["random", "forward", "oracle", "fantasyvln"] {
         say(format!(
             "evaluating {name} on {} test episodes",
@@ -164,6 +165,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         ));
         let out = args.out.join(format!("results_{name}.jsonl"));
         let (m, aps) = eval_agent(&data, &episodes, name, &policy, args.seed, &out, !args.json)?;
+        results.push(out);
         table.push((name, m, aps));
         let mut v = serde_json::to_value(m)?;
         v["APS"] = json!(aps);
@@ -186,6 +188,14 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             t0.elapsed().as_secs_f64()
         );
     }
+    let summary = json!({ "agents": agents });
+    let files = super::report::ReportFiles {
+        runs: &[args.out.join("run")],
+        results: &results,
+        data: Some(&data),
+        summary: Some((&summary, Path::new("the quickstart's agents"))),
+    };
+    super::report::report_at_end(&args.out, &files, "fantasyvln quickstart", args.json)?;
     Ok(0)
 }
 
