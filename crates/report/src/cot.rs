@@ -127,18 +127,8 @@ mod tests {
 
     #[test]
     fn reads_calls_from_a_record_and_names_bad_entries() {
-        let mut r = EpisodeRecord {
-            episode: "ep".into(),
-            kind: lhvln::EpisodeKind::Lh,
-            robot: lhvln::Robot::Spot,
-            successes: vec![false],
-            oracle_successes: vec![false],
-            navigation_steps: vec![1],
-            navigation_errors: vec![2.0],
-            gt_step: vec![3],
-            gt_path: vec![2.0],
-            extra: Default::default(),
-        };
+        let mut r = crate::testing::record(&[false], lhvln::Robot::Spot);
+        r.episode = "ep".into();
         assert!(calls(&r).unwrap().is_empty());
         r.extra.insert(
             "cot_calls".into(),

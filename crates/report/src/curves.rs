@@ -9,7 +9,6 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use anyhow::Context;
 use plot::{smooth, Series};
 use serde_json::Value;
 
@@ -91,23 +90,11 @@ const SPECS: &[Spec] = &[
 
 /// Reads every line of a metrics file as a JSON object; a bad line is an error naming it.
 pub fn read_lines(path: &Path) -> anyhow::Result<Vec<Value>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| {
-            let v: Value = serde_json::from_str(l)
-                .with_context(|| format!("{} line {}", path.display(), i + 1))?;
-            anyhow::ensure!(
-                v.is_object(),
-                "{} line {}: not a JSON object",
-                path.display(),
-                i + 1
-            );
-            Ok(v)
-        })
-        .collect()
+    let recs: Vec<Value> = lhvln::format::io::read_jsonl(path)?;
+    if let Some(i) = recs.iter().position(|v| !v.is_object()) {
+        anyhow::bail!("{}: record {} is not a JSON object", path.display(), i + 1);
+    }
+    Ok(recs)
 }
 
 /// The x of a record: its `step` field, else its position (1-based).
@@ -247,8 +234,11 @@ mod tests {
         let bytes: usize = charts(&long).0.iter().map(|c| c.render().len()).sum();
         assert!(bytes <= crate::RUN_BUDGET_BYTES, "{bytes} bytes of curves");
 
-        std::fs::write(&p, format!("{text}[1]\n")).unwrap();
+        std::fs::write(&p, format!("{text}{{oops\n")).unwrap();
         let e = format!("{:#}", read_lines(&p).unwrap_err());
         assert!(e.contains("metrics.jsonl line 21"), "{e}");
+        std::fs::write(&p, format!("{text}[1]\n")).unwrap();
+        let e = format!("{:#}", read_lines(&p).unwrap_err());
+        assert!(e.contains("record 21 is not a JSON object"), "{e}");
     }
 }

@@ -130,25 +130,14 @@ mod tests {
     use serde_json::json;
 
     fn set(path: &str, agent: &str) -> ResultsSet {
-        let mut extra = serde_json::Map::new();
-        extra.insert("agent".into(), agent.into());
-        extra.insert("actions".into(), 10.into());
-        extra.insert("agent_seconds".into(), 0.5.into());
+        let mut r = crate::testing::record(&[true], lhvln::Robot::Spot);
+        r.extra.insert("agent".into(), agent.into());
+        r.extra.insert("actions".into(), 10.into());
+        r.extra.insert("agent_seconds".into(), 0.5.into());
         ResultsSet {
             path: path.into(),
             label: String::new(),
-            records: vec![EpisodeRecord {
-                episode: "e".into(),
-                kind: lhvln::EpisodeKind::Lh,
-                robot: lhvln::Robot::Spot,
-                successes: vec![true],
-                oracle_successes: vec![true],
-                navigation_steps: vec![10],
-                navigation_errors: vec![0.5],
-                gt_step: vec![8],
-                gt_path: vec![3.0],
-                extra,
-            }],
+            records: vec![r],
             summary: None,
         }
     }

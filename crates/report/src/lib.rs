@@ -38,6 +38,29 @@ pub mod source;
 pub mod svg;
 pub mod table;
 
+/// Records for the unit tests.
+#[cfg(test)]
+pub(crate) mod testing {
+    use lhvln::{EpisodeKind, EpisodeRecord, Robot};
+
+    /// An LH record of `robot` with these subtask outcomes (every subtask 10 steps, 0.5 m NE).
+    pub fn record(successes: &[bool], robot: Robot) -> EpisodeRecord {
+        let n = successes.len();
+        EpisodeRecord {
+            episode: "e".into(),
+            kind: EpisodeKind::Lh,
+            robot,
+            successes: successes.to_vec(),
+            oracle_successes: vec![true; n],
+            navigation_steps: vec![10; n],
+            navigation_errors: vec![0.5; n],
+            gt_step: vec![8; n],
+            gt_path: vec![3.0; n],
+            extra: Default::default(),
+        }
+    }
+}
+
 use std::fmt::Write;
 use std::path::{Path, PathBuf};
 

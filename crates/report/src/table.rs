@@ -152,23 +152,9 @@ pub fn metric_table(sets: &[ResultsSet]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use lhvln::{EpisodeKind, EpisodeRecord, Robot};
+    use crate::testing::record as rec;
+    use lhvln::Robot;
     use serde_json::json;
-
-    fn rec(s: &[bool], robot: Robot) -> EpisodeRecord {
-        EpisodeRecord {
-            episode: "e".into(),
-            kind: EpisodeKind::Lh,
-            robot,
-            successes: s.to_vec(),
-            oracle_successes: vec![true; s.len()],
-            navigation_steps: vec![10; s.len()],
-            navigation_errors: vec![0.5; s.len()],
-            gt_step: vec![8; s.len()],
-            gt_path: vec![3.0; s.len()],
-            extra: Default::default(),
-        }
-    }
 
     #[test]
     fn buckets_in_order_best_in_bold_and_intervals() {

@@ -63,6 +63,20 @@ pub fn read_json<T: DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
     serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", path.display()))
 }
 
+/// Reads a JSON-lines file: one value per non-blank line; a line that does not parse is an error
+/// naming the file and the line.
+pub fn read_jsonl<T: DeserializeOwned>(path: &Path) -> anyhow::Result<Vec<T>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            serde_json::from_str(l).with_context(|| format!("{} line {}", path.display(), i + 1))
+        })
+        .collect()
+}
+
 /// Reads a gzip-compressed JSON file.
 pub fn read_json_gz<T: DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
     let f = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
