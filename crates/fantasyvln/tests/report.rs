@@ -87,31 +87,37 @@ fn tiny_run(dir: &Path) -> PathBuf {
     run_dir
 }
 
-/// The browser: Debian's `chromium` (CI installs it).
-fn chromium() -> Command {
+/// Opens `url` in headless Chromium (Debian's `chromium`; CI installs it) with `action`
+/// (`--dump-dom` or `--screenshot=F`), asserts that it succeeded and that the page logged no
+/// console message (any message, error or uncaught exception), and returns its stdout.
+fn browse(url: &str, action: &str) -> Vec<u8> {
     let found = Command::new("chromium").arg("--version").output();
     assert!(
         found.is_ok_and(|o| o.status.success()),
         "these checks need headless Chromium: apt-get install -y --no-install-recommends chromium"
     );
-    let mut c = Command::new("chromium");
-    c.args([
-        "--headless",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--hide-scrollbars",
-        &format!("--window-size={},{}", WINDOW.0, WINDOW.1),
-    ]);
-    c
-}
-
-/// Console lines Chromium logged (any message, error or uncaught exception of the page).
-fn console_lines(stderr: &[u8]) -> Vec<String> {
-    String::from_utf8_lossy(stderr)
+    let out = Command::new("chromium")
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--hide-scrollbars",
+            &format!("--window-size={},{}", WINDOW.0, WINDOW.1),
+            "--enable-logging=stderr",
+            "--v=0",
+            action,
+            url,
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "chromium {action} failed");
+    let console: Vec<String> = String::from_utf8_lossy(&out.stderr)
         .lines()
         .filter(|l| l.contains(":CONSOLE") || l.contains("Uncaught"))
         .map(str::to_string)
-        .collect()
+        .collect();
+    assert_eq!(console, Vec::<String>::new(), "console output of {action}");
+    out.stdout
 }
 
 /// A copy of the page with a probe appended: after the page's own script ran, it writes the
@@ -242,25 +248,16 @@ fn report_of_a_tiny_run_renders_in_headless_chromium() {
         );
     }
     assert_eq!(html.matches("<section class=\"episode\"").count(), n);
-    assert!(
-        html.contains("Find the") || html.contains("instr"),
-        "instructions shown"
+    assert_eq!(
+        html.matches("<p class=\"instr\">").count(),
+        n,
+        "instructions"
     );
 
     // The browser: the DOM after the scripts ran (boxes, filter), then the screenshot.
     let probed = probed_copy(&page, tmp.path());
     let url = format!("file://{}", probed.display());
-    let dom = chromium()
-        .args(["--enable-logging=stderr", "--v=0", "--dump-dom", &url])
-        .output()
-        .unwrap();
-    assert!(dom.status.success(), "chromium --dump-dom failed");
-    assert_eq!(
-        console_lines(&dom.stderr),
-        Vec::<String>::new(),
-        "console output"
-    );
-    let dom_text = String::from_utf8_lossy(&dom.stdout).to_string();
+    let dom_text = String::from_utf8_lossy(&browse(&url, "--dump-dom")).to_string();
     assert_eq!(
         body_attr(&dom_text, "data-count"),
         "4 shown",
@@ -271,21 +268,7 @@ fn report_of_a_tiny_run_renders_in_headless_chromium() {
     let boxes: Value = serde_json::from_str(&body_attr(&dom_text, "data-boxes")).unwrap();
 
     let shot = tmp.path().join("shot.png");
-    let o = chromium()
-        .args([
-            "--enable-logging=stderr",
-            "--v=0",
-            &format!("--screenshot={}", shot.display()),
-            &url,
-        ])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "chromium --screenshot failed");
-    assert_eq!(
-        console_lines(&o.stderr),
-        Vec::<String>::new(),
-        "console output"
-    );
+    browse(&url, &format!("--screenshot={}", shot.display()));
     let img = image::open(&shot).unwrap().to_rgb8();
     assert_eq!(img.dimensions(), WINDOW);
     let get = |k: &str| -> [i64; 4] {
