@@ -24,6 +24,8 @@
 //! most [`EPISODE_BUDGET_BYTES`] plus [`CALL_BUDGET_BYTES`] per CoT call shown, a run's training
 //! curves [`RUN_BUDGET_BYTES`], and the rest of the page [`BASE_BUDGET_BYTES`].
 
+#![warn(missing_docs)]
+
 pub mod cot;
 pub mod curves;
 pub mod episode;
