@@ -187,6 +187,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     let episodes = dataset.episodes(Split::Test, false)?;
     let mut agents = BTreeMap::new();
     let mut table = Vec::new();
+    let mut results = Vec::new();
     for name in ["random", "forward", "oracle", "fantasyvln"] {
         say(format!(
             "evaluating {name} on {} test episodes",
@@ -194,6 +195,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         ));
         let out = args.out.join(format!("results_{name}.jsonl"));
         let e = eval_agent(&data, &episodes, name, &policy, args.seed, &out, !args.json)?;
+        results.push(out);
         table.push((name, e.metrics, e.aps));
         agents.insert(name.to_string(), e.to_json()?);
     }
@@ -234,6 +236,14 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             t0.elapsed().as_secs_f64()
         );
     }
+    let summary = json!({ "agents": agents });
+    let files = super::report::ReportFiles {
+        runs: &[args.out.join("run")],
+        results: &results,
+        data: Some(&data),
+        summary: Some((&summary, Path::new("the quickstart's agents"))),
+    };
+    super::report::report_at_end(&args.out, &files, "fantasyvln quickstart", args.json)?;
     Ok(0)
 }
 
