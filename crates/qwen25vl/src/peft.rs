@@ -196,12 +196,10 @@ where
         serde_json::to_string_pretty(&config)?.as_bytes(),
     )?;
     let weights = dir.join(ADAPTER_WEIGHTS);
-    let tmp = dir.join(format!(".{ADAPTER_WEIGHTS}.tmp{}", std::process::id()));
     let map: HashMap<String, Tensor> = tensors.into_iter().collect();
-    candle_core::safetensors::save(&map, &tmp)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, &weights)
-        .with_context(|| format!("renaming to {}", weights.display()))?;
+    durable::write_atomic_with(&weights, |tmp| {
+        Ok(candle_core::safetensors::save(&map, tmp)?)
+    })?;
     Ok(n)
 }
 

@@ -262,25 +262,8 @@ fn truncate(s: &str) -> String {
     s.chars().take(60).collect()
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let name = path
-        .file_name()
-        .ok_or_else(|| anyhow!("no file name in {}", path.display()))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
-    Ok(())
-}
+/// Writes `bytes` to `path` atomically (the workspace's one helper, [`durable::write_atomic`]).
+pub use durable::write_atomic;
 
 /// The order in which the tiny tokenizer adds Qwen's specials after its BPE vocabulary, chosen so
 /// that the vision ids land on the last four ids as in the tiny fixture model's config.

@@ -138,22 +138,7 @@ pub fn load_rgb(path: &std::path::Path) -> Result<RgbImage> {
         .to_rgb8())
 }
 
-/// Saves an image atomically (temp file + rename); the format follows the extension.
+/// Saves an image atomically (temp file + fsync + rename); the format follows the extension.
 pub fn save_image_atomic(img: &RgbImage, path: &std::path::Path) -> Result<()> {
-    use anyhow::Context;
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(std::path::Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("png");
-    let tmp = dir.join(format!(
-        ".{}.tmp{}.{ext}",
-        path.file_stem().and_then(|s| s.to_str()).unwrap_or("img"),
-        std::process::id()
-    ));
-    img.save(&tmp)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
-    Ok(())
+    durable::write_atomic_with(path, |tmp| Ok(img.save(tmp)?))
 }

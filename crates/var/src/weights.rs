@@ -97,21 +97,7 @@ pub fn expect_shape(
     Ok(())
 }
 
-/// Writes `tensors` to `path` as safetensors atomically (temp file in the same folder + rename).
+/// Writes `tensors` to `path` as safetensors atomically (temp file, fsync, rename).
 pub fn save_safetensors_atomic(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        path.file_name().and_then(|n| n.to_str()).unwrap_or("out"),
-        std::process::id()
-    ));
-    candle_core::safetensors::save(tensors, &tmp)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    Ok(())
+    durable::write_atomic_with(path, |tmp| Ok(candle_core::safetensors::save(tensors, tmp)?))
 }

@@ -12,12 +12,6 @@ use anyhow::{bail, Context, Result};
 
 pub use crate::store::write_atomic;
 
-fn sync_dir(dir: &Path) {
-    if let Ok(d) = fs::File::open(dir) {
-        let _ = d.sync_all();
-    }
-}
-
 /// The checkpoints of one training run, under `root`.
 #[derive(Debug, Clone)]
 pub struct CheckpointDir {
@@ -49,16 +43,14 @@ impl CheckpointDir {
         let tmp = self.root.join(format!(".tmp-step-{step:08}"));
         fs::create_dir_all(&tmp)?;
         fill(&tmp).with_context(|| format!("writing checkpoint {}", tmp.display()))?;
-        for entry in fs::read_dir(&tmp)? {
-            fs::File::open(entry?.path())?.sync_all()?;
-        }
-        sync_dir(&tmp);
+        // Every file of the tree (`model/` included) is on disk before the rename publishes it.
+        durable::sync_tree(&tmp)?;
         let dst = self.path_of(step);
         if dst.exists() {
             fs::remove_dir_all(&dst)?;
         }
         fs::rename(&tmp, &dst).with_context(|| format!("renaming into {}", dst.display()))?;
-        sync_dir(&self.root);
+        durable::sync_dir(&self.root);
         write_atomic(
             &self.root.join("latest"),
             format!("step-{step:08}\n").as_bytes(),
