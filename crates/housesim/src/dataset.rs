@@ -243,11 +243,7 @@ pub fn generate(
 ) -> anyhow::Result<GenSummary> {
     let t0 = Instant::now();
     anyhow::ensure!(opts.scenes > 0, "--scenes must be at least 1");
-    anyhow::ensure!(
-        opts.size >= 16,
-        "--size must be at least 16 (got {})",
-        opts.size
-    );
+    crate::scene::check_view_size(opts.size, "--size")?;
     let params = SimParams::new(
         opts.preset,
         opts.seed,

@@ -18,6 +18,20 @@ pub const VERSION: u32 = 1;
 /// File name of the generator parameters at the dataset root.
 pub const PARAMS_FILE: &str = "fantasyvln_sim.json";
 
+/// Smallest view side the renderer supports (pixels).
+pub const MIN_VIEW_SIZE: u32 = 16;
+/// Largest view side accepted from a flag or a dataset file (a 2048 px view is 12 MiB).
+pub const MAX_VIEW_SIZE: u32 = 2048;
+
+/// Checks a view side against [`MIN_VIEW_SIZE`]..=[`MAX_VIEW_SIZE`]; the error names `what`
+/// (a flag or a file's field) and the value.
+pub fn check_view_size(size: u32, what: &str) -> anyhow::Result<()> {
+    if !(MIN_VIEW_SIZE..=MAX_VIEW_SIZE).contains(&size) {
+        bail!("{what} = {size} is out of range ({MIN_VIEW_SIZE}..={MAX_VIEW_SIZE} pixels)");
+    }
+    Ok(())
+}
+
 /// The generator parameters of a dataset (`DIR/fantasyvln_sim.json`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SimParams {
@@ -83,12 +97,9 @@ impl SimParams {
                 p.version
             );
         }
-        if p.size < 16 {
-            bail!(
-                "{}: field \"size\" ({}) is too small",
-                path.display(),
-                p.size
-            );
+        check_view_size(p.size, &format!("{}: field \"size\"", path.display()))?;
+        if p.scenes.is_empty() {
+            bail!("{}: field \"scenes\" is empty", path.display());
         }
         Ok(p)
     }

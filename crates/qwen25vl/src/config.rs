@@ -111,7 +111,7 @@ fn req<'a>(obj: &'a Value, key: &str, ctx: &str) -> Result<&'a Value> {
 fn req_usize(obj: &Value, key: &str, ctx: &str) -> Result<usize> {
     let v = req(obj, key, ctx)?;
     v.as_u64()
-        .map(|x| x as usize)
+        .and_then(|x| usize::try_from(x).ok())
         .ok_or_else(|| anyhow!("field `{key}` in {ctx} must be a non-negative integer, got {v}"))
 }
 
@@ -244,8 +244,8 @@ impl Config {
                 .or_else(|| tc.get(k))
                 .ok_or_else(|| anyhow!("missing field `{k}` in config"))?;
             v.as_u64()
-                .map(|x| x as u32)
-                .ok_or_else(|| anyhow!("field `{k}` must be an integer, got {v}"))
+                .and_then(|x| u32::try_from(x).ok())
+                .ok_or_else(|| anyhow!("field `{k}` must be a token id (0..2^32), got {v}"))
         };
         let cfg = Config {
             text,
@@ -259,10 +259,46 @@ impl Config {
         Ok(cfg)
     }
 
-    /// Checks the shape constraints the model relies on.
+    /// Checks the shape constraints the model relies on: every size within its bound (so
+    /// nothing divides by zero or allocates without limit), every float finite and positive,
+    /// and the divisibilities below. Errors name the field and its value.
     pub fn validate(&self) -> Result<()> {
         let t = &self.text;
         let v = &self.vision;
+        for (field, value, max) in [
+            ("vocab_size", t.vocab_size, 1 << 22),
+            ("hidden_size", t.hidden_size, 1 << 16),
+            ("intermediate_size", t.intermediate_size, 1 << 18),
+            ("num_hidden_layers", t.num_hidden_layers, 1024),
+            ("num_attention_heads", t.num_attention_heads, 1024),
+            ("num_key_value_heads", t.num_key_value_heads, 1024),
+            ("max_position_embeddings", t.max_position_embeddings, 1 << 24),
+            ("vision_config.depth", v.depth, 1024),
+            ("vision_config.hidden_size", v.hidden_size, 1 << 16),
+            ("vision_config.intermediate_size", v.intermediate_size, 1 << 18),
+            ("vision_config.num_heads", v.num_heads, 1024),
+            ("vision_config.in_channels", v.in_channels, 16),
+            ("vision_config.patch_size", v.patch_size, 1024),
+            ("vision_config.spatial_merge_size", v.spatial_merge_size, 64),
+            ("vision_config.temporal_patch_size", v.temporal_patch_size, 64),
+            ("vision_config.window_size", v.window_size, 1 << 16),
+        ] {
+            if !(1..=max).contains(&value) {
+                bail!("config field `{field}` = {value} is out of range (1..={max})");
+            }
+        }
+        for (field, value) in [
+            ("rms_norm_eps", t.rms_norm_eps),
+            ("rope_theta", t.rope_theta),
+            ("vision_config.tokens_per_second", v.tokens_per_second),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                bail!("config field `{field}` = {value} must be a finite number > 0");
+            }
+        }
+        if let Some(&s) = t.mrope_section.iter().find(|&&s| s > 1 << 16) {
+            bail!("config field `mrope_section` entry {s} is out of range");
+        }
         if t.num_attention_heads == 0 || !t.hidden_size.is_multiple_of(t.num_attention_heads) {
             bail!(
                 "text hidden_size {} is not divisible by num_attention_heads {}",
@@ -309,7 +345,7 @@ impl Config {
                 v.depth
             );
         }
-        let win = v.window_size / v.spatial_merge_size / v.patch_size.max(1);
+        let win = v.window_size / v.spatial_merge_size / v.patch_size;
         if win == 0 {
             bail!(
                 "window_size {} too small for patch {} x merge {}",

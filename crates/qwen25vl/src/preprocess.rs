@@ -142,8 +142,30 @@ impl ImageProcessor {
         if let Some(s) = arr3("image_std")? {
             p.image_std = s;
         }
-        if p.patch_size == 0 || p.merge_size == 0 || p.temporal_patch_size == 0 {
-            bail!("patch_size, merge_size and temporal_patch_size must be positive");
+        for (field, value, max) in [
+            ("patch_size", p.patch_size, 1024),
+            ("merge_size", p.merge_size, 64),
+            ("temporal_patch_size", p.temporal_patch_size, 64),
+            ("max_pixels", p.max_pixels, 1 << 28),
+        ] {
+            if !(1..=max).contains(&value) {
+                bail!("preprocessor field `{field}` = {value} is out of range (1..={max})");
+            }
+        }
+        if p.min_pixels > p.max_pixels {
+            bail!(
+                "preprocessor `min_pixels` {} exceeds `max_pixels` {}",
+                p.min_pixels,
+                p.max_pixels
+            );
+        }
+        for (k, v) in [("image_mean", p.image_mean), ("image_std", p.image_std)] {
+            if v.iter().any(|x| !x.is_finite()) {
+                bail!("preprocessor `{k}` {v:?} has a non-finite entry");
+            }
+        }
+        if p.image_std.contains(&0.0) {
+            bail!("preprocessor `image_std` {:?} has a zero entry", p.image_std);
         }
         Ok(p)
     }

@@ -124,6 +124,12 @@ impl VarScales {
                 if a > b {
                     bail!("empty scale range {part:?} in --var-scales {s:?}");
                 }
+                if b > VAR_PATCH_NUMS.len() {
+                    bail!(
+                        "--var-scales {s:?}: scale {b} is out of range (1..={})",
+                        VAR_PATCH_NUMS.len()
+                    );
+                }
                 v.extend(a..=b);
             } else {
                 v.push(

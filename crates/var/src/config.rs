@@ -1,7 +1,7 @@
 //! Model configurations, read from checkpoint shapes where the checkpoint determines them.
 
 use crate::weights::shape_of;
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -9,6 +9,30 @@ use std::path::Path;
 
 /// The reference scale schedule at 256 px: `1,2,3,4,5,6,8,10,13,16`.
 pub const DEFAULT_PATCH_NUMS: [usize; 10] = [1, 2, 3, 4, 5, 6, 8, 10, 13, 16];
+
+/// Largest side of one scale (the released schedule ends at 16).
+pub const MAX_PATCH_NUM: usize = 64;
+
+/// Checks a scale schedule (`--patch-nums`): non-empty, at most 32 scales, each side in
+/// `1..=MAX_PATCH_NUM`, strictly increasing. The error names the schedule and the bad entry.
+pub fn check_patch_nums(patch_nums: &[usize]) -> Result<()> {
+    if patch_nums.is_empty() {
+        bail!("patch_nums is empty");
+    }
+    if patch_nums.len() > 32 {
+        bail!("patch_nums has {} scales; at most 32", patch_nums.len());
+    }
+    if let Some(&p) = patch_nums
+        .iter()
+        .find(|&&p| !(1..=MAX_PATCH_NUM).contains(&p))
+    {
+        bail!("patch_nums {patch_nums:?}: scale side {p} is out of range (1..={MAX_PATCH_NUM})");
+    }
+    if patch_nums.windows(2).any(|w| w[0] >= w[1]) {
+        bail!("patch_nums {patch_nums:?} must increase strictly");
+    }
+    Ok(())
+}
 
 /// Configuration of the multi-scale VQ-VAE (`VQVAE` of the reference).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -81,13 +105,18 @@ impl VqVaeConfig {
                 bail!("vqvae config: width ch*ch_mult[{i}] = {} is not a multiple of 32 (GroupNorm groups)", self.ch * m);
             }
         }
-        if self.patch_nums.is_empty() {
-            bail!("vqvae config: patch_nums is empty");
-        }
-        if self.patch_nums.windows(2).any(|w| w[0] >= w[1]) {
+        if self.ch_mult.len() > 8 {
             bail!(
-                "vqvae config: patch_nums {:?} must increase strictly",
-                self.patch_nums
+                "vqvae config: {} downsampling levels (ch_mult {:?}); at most 8",
+                self.ch_mult.len(),
+                self.ch_mult
+            );
+        }
+        check_patch_nums(&self.patch_nums).context("vqvae config")?;
+        if !(self.quant_resi.is_finite() && (0.0..=1.0).contains(&self.quant_resi.abs())) {
+            bail!(
+                "vqvae config: quant_resi {} must be a finite number in [-1, 1]",
+                self.quant_resi
             );
         }
         if self.vocab_size == 0 || self.vocab_size > 4096 * 16 {
@@ -232,6 +261,7 @@ impl VarConfig {
         patch_nums: &[usize],
         num_heads: Option<usize>,
     ) -> Result<Self> {
+        check_patch_nums(patch_nums).with_context(|| format!("loading {}", file.display()))?;
         let we = shape_of(map, "word_embed.weight", file)?;
         if we.len() != 2 {
             bail!(

@@ -3,6 +3,7 @@
 
 pub mod ablation;
 pub mod eval;
+pub mod flags;
 pub mod metrics;
 pub mod model;
 pub mod policy;

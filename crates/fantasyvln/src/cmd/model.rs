@@ -29,19 +29,19 @@ pub enum Cmd {
         #[arg(long, requires = "config")]
         random_init: bool,
         /// Number of images (3 current + history views).
-        #[arg(long, default_value_t = 23)]
+        #[arg(long, default_value_t = 23, value_parser = crate::cmd::flags::count)]
         images: usize,
         /// Image side in pixels.
-        #[arg(long, default_value_t = 224)]
+        #[arg(long, default_value_t = 224, value_parser = crate::cmd::flags::image_side)]
         image_side: usize,
         /// Text tokens before and after the images.
-        #[arg(long, default_value_t = 60)]
+        #[arg(long, default_value_t = 60, value_parser = crate::cmd::flags::count)]
         text: usize,
         /// Tokens to generate.
-        #[arg(long, default_value_t = 5)]
+        #[arg(long, default_value_t = 5, value_parser = crate::cmd::flags::count)]
         new_tokens: usize,
         /// Runs per figure (median reported).
-        #[arg(long, default_value_t = 3)]
+        #[arg(long, default_value_t = 3, value_parser = crate::cmd::flags::count)]
         repeats: usize,
         /// Weight dtype: f32, bf16 or f16.
         #[arg(long, default_value = "f32")]

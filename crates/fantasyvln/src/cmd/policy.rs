@@ -27,13 +27,13 @@ pub struct BenchArgs {
     #[arg(long, value_delimiter = ',', default_value = "non_cot")]
     modes: Vec<String>,
     /// History lengths (front views of the current subtask, at most 20), comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "0,1,2,5,10,20")]
+    #[arg(long, value_delimiter = ',', default_value = "0,1,2,5,10,20", value_parser = super::flags::count0)]
     history: Vec<usize>,
     /// Timed calls per point; the median is reported.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 5, value_parser = super::flags::count)]
     repeats: usize,
     /// Side of the (seeded noise) views in pixels; the model resizes them as in evaluation.
-    #[arg(long, default_value_t = 112)]
+    #[arg(long, default_value_t = 112, value_parser = super::flags::view_size)]
     size: u32,
     /// Print one JSON object instead of the table.
     #[arg(long)]

@@ -222,12 +222,13 @@ fn prepare(data: &Path, split: &str, out: &Path, c: &CommonArgs) -> Result<Prepa
     opts.history_augment = !c.no_augment;
     opts.shifted_windows = c.shifted_windows && !c.no_augment;
     opts.seed = c.seed;
-    opts.var_batch = c.var_batch.max(1);
-    opts.concurrency = c.concurrency.max(1);
+    opts.var_batch = c.var_batch;
+    opts.concurrency = c.concurrency;
     opts.skip_bad = c.skip_bad;
     opts.retry_failed = c.retry_failed;
     opts.progress = !c.no_progress;
     opts.limit = c.limit;
+    opts.validate()?;
     let ann = annotator(c)?;
     let schedule: Vec<usize> = c
         .var_schedule

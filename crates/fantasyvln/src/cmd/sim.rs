@@ -66,7 +66,7 @@ pub struct ViewArgs {
 #[derive(clap::Args)]
 pub struct BenchArgs {
     /// View size in pixels.
-    #[arg(long, default_value_t = 366)]
+    #[arg(long, default_value_t = 366, value_parser = super::flags::view_size)]
     size: u32,
     /// Steps per walker.
     #[arg(long, default_value_t = 600)]
