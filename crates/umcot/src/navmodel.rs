@@ -109,7 +109,7 @@ impl TryFrom<PartialModelSpec> for ModelSpec {
             "dir" => ModelSpec::dir(PathBuf::new(), 0),
             other => return Err(format!("model preset {other:?} is not one of tiny, dir")),
         };
-        Ok(ModelSpec {
+        ModelSpec {
             preset: p.preset,
             model_dir: p.model_dir,
             seed: p.seed.unwrap_or(base.seed),
@@ -122,11 +122,55 @@ impl TryFrom<PartialModelSpec> for ModelSpec {
             lora_vision: p.lora_vision.unwrap_or(base.lora_vision),
             base_adapter: p.base_adapter,
             init: p.init.unwrap_or(base.init),
-        })
+        }
+        .checked()
     }
 }
 
+/// Largest `image_side` accepted (a 4096 px view is already 21 000 vision tokens).
+pub const MAX_IMAGE_SIDE: usize = 4096;
+
 impl ModelSpec {
+    /// Checks the ranges of the numbers (what a config or checkpoint file may hold); the error
+    /// names the field and the value.
+    pub fn validate(&self) -> Result<()> {
+        self.clone().checked().map(|_| ()).map_err(anyhow::Error::msg)
+    }
+
+    fn checked(self) -> std::result::Result<ModelSpec, String> {
+        if !(1..=MAX_IMAGE_SIDE).contains(&self.image_side) {
+            return Err(format!(
+                "model.image_side = {} is out of range (1..={MAX_IMAGE_SIDE})",
+                self.image_side
+            ));
+        }
+        if !(1..=1024).contains(&self.lora_r) {
+            return Err(format!(
+                "model.lora_r = {} is out of range (1..=1024)",
+                self.lora_r
+            ));
+        }
+        if !(self.lora_alpha.is_finite() && self.lora_alpha > 0.0) {
+            return Err(format!(
+                "model.lora_alpha = {} must be a finite number > 0",
+                self.lora_alpha
+            ));
+        }
+        if !(0.0..1.0).contains(&self.lora_dropout) {
+            return Err(format!(
+                "model.lora_dropout = {} must be in [0, 1)",
+                self.lora_dropout
+            ));
+        }
+        if !(0.0..=10.0).contains(&self.new_rows_noise) {
+            return Err(format!(
+                "model.new_rows_noise = {} must be in [0, 10]",
+                self.new_rows_noise
+            ));
+        }
+        Ok(self)
+    }
+
     /// The `tiny` preset: 112-pixel views, LoRA rank 32 / alpha 64, no dropout.
     pub fn tiny(seed: u64) -> ModelSpec {
         ModelSpec {
@@ -457,9 +501,11 @@ impl NavModel {
         let vocab = adapter.load_into(&mut model)?.with_context(|| {
             format!("{}: the adapter has no trainable token rows", dir.display())
         })?;
-        Ok(NavModel::assemble(
-            spec, model, vocab, ext.tokens, tokenizer, processor,
-        ))
+        let mut nav = NavModel::assemble(spec, model, vocab, ext.tokens, tokenizer, processor);
+        // A diverged run's weights must not be trained on or evaluated.
+        let what = format!("the adapter in {}", dir.display());
+        crate::train::guard::ensure_finite_params(&nav.trainable(), &what)?;
+        Ok(nav)
     }
 
     /// Writes the spec and the adapter (PEFT layout) into `dir` (created if needed).

@@ -31,7 +31,7 @@ use crate::train::checkpoint::{write_atomic, CheckpointDir};
 use crate::train::loss::masked_ce;
 use crate::train::optim::{CosineSchedule, Grads};
 use crate::train::trainer::{
-    device, load_checkpoint, optimizer, progress_bar, save_checkpoint, truncate_metrics,
+    device, optimizer, progress_bar, save_checkpoint, truncate_metrics,
     EpochOrder, RunOptions, RunState,
 };
 
@@ -135,6 +135,15 @@ impl PretrainConfig {
             "warmup_ratio must be in [0, 1)"
         );
         ensure!(self.view_size >= 28, "view_size must be >= 28");
+        housesim::scene::check_view_size(self.view_size, "view_size")?;
+        self.model.validate()?;
+        crate::train::bounds::finite_in("weight_decay", self.weight_decay, 0.0, 1e3)?;
+        crate::train::bounds::finite_in("max_grad_norm", self.max_grad_norm, 0.0, f64::MAX)?;
+        ensure!(
+            self.batch_size <= crate::train::bounds::MAX_SAMPLES_PER_ITERATION,
+            "batch_size = {} is out of range",
+            self.batch_size
+        );
         Ok(())
     }
 
@@ -457,10 +466,14 @@ const CONFIG_FILE: &str = "pretrain.json";
 pub fn pretrain(cfg: &PretrainConfig, out: &Path, run: RunOptions) -> Result<PretrainReport> {
     cfg.validate()?;
     let device = device(&cfg.device)?;
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let _lock = crate::train::rundir::lock(out, "pretrain")?;
     let cfg_path = out.join(CONFIG_FILE);
     let ckpts = CheckpointDir::new(out.join("checkpoints"));
-    let latest = if run.resume { ckpts.latest()? } else { None };
+    let latest = if run.resume {
+        crate::train::rundir::newest_intact(&ckpts, &device)?
+    } else {
+        None
+    };
     if latest.is_some() {
         let text = std::fs::read_to_string(&cfg_path)
             .with_context(|| format!("reading {}", cfg_path.display()))?;
@@ -479,11 +492,9 @@ pub fn pretrain(cfg: &PretrainConfig, out: &Path, run: RunOptions) -> Result<Pre
     }
     write_atomic(&cfg_path, serde_json::to_string_pretty(cfg)?.as_bytes())?;
 
-    let (mut nav, mut state, opt_state) = match &latest {
-        Some(dir) => {
-            let (nav, st, t) = load_checkpoint(dir, &device)?;
-            (nav, st, Some(t))
-        }
+    let resumed = latest.is_some();
+    let (mut nav, mut state, opt_state) = match latest {
+        Some(c) => (c.nav, c.state, Some(c.optimizer)),
         None => (
             NavModel::new(&cfg.model, &device)?,
             RunState {
@@ -499,7 +510,14 @@ pub fn pretrain(cfg: &PretrainConfig, out: &Path, run: RunOptions) -> Result<Pre
     // state: |logit| < 1.3), so the answer words could never become likely: all its rows but the
     // first are trained, saved as PEFT trainable tokens. The new FantasyVLN input rows are not
     // part of the base (fine-tuning extends the vocabulary afresh) and stay frozen.
-    if latest.is_none() {
+    ensure!(
+        state.step <= cfg.steps,
+        "{}: the newest checkpoint is at step {}, beyond steps = {}: nothing left to train",
+        out.display(),
+        state.step,
+        cfg.steps
+    );
+    if !resumed {
         if let Some(head) = nav.vocab.lm_head.as_mut() {
             *head = TokenRows::split(&head.weight()?, 1)?;
         }
@@ -535,6 +553,7 @@ pub fn pretrain(cfg: &PretrainConfig, out: &Path, run: RunOptions) -> Result<Pre
         .stop_after
         .map(|n| (state.step + n).min(cfg.steps))
         .unwrap_or(cfg.steps);
+    let mut guard = crate::train::guard::NonFiniteGuard::new(0);
     while state.step < stop_at {
         let t0 = Instant::now();
         let picks: Vec<usize> = (0..cfg.batch_size)
@@ -546,6 +565,7 @@ pub fn pretrain(cfg: &PretrainConfig, out: &Path, run: RunOptions) -> Result<Pre
         opt.accumulate(&mut grads, &score.loss.backward()?)?;
         let lr = cfg.lr * sched.factor(state.step);
         let grad_norm = opt.clipped_step(&grads, lr, cfg.max_grad_norm, 1)?;
+        guard.check(state.step + 1, loss, &[grad_norm])?;
         state.step += 1;
         state.cursor += cfg.batch_size;
         state.initial_loss.get_or_insert(loss);

@@ -122,6 +122,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     };
     let options = policy_options(args.temperature, args.seed)?;
     let base = base_adapter(&args.base)?;
+    let _lock = durable::OutputLock::dir(&args.out, "ablation")?;
     let data = args.out.join("data");
     let samples = args.out.join("samples");
     plan.ensure(&data, &samples, true, &say)?;
@@ -163,6 +164,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
                 resume: true,
                 progress: true,
                 stop_after: None,
+                allow_config_change: false,
             },
         )?;
         let model_dir = report.model_dir.clone().context("no checkpoint written")?;

@@ -78,6 +78,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             resume: args.resume,
             progress: !args.json,
             stop_after: None,
+            allow_config_change: false,
         },
     )?;
     if args.json {

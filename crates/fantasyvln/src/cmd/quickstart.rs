@@ -137,6 +137,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             resume: true,
             progress: !args.json,
             stop_after: None,
+            allow_config_change: false,
         },
     )?;
     let model_dir = report
@@ -366,6 +367,7 @@ pub fn quickstart_config(
             checkpoint_every: 100,
             keep_checkpoints: 2,
             device: "cpu".into(),
+            ..TrainSettings::default()
         },
     }
 }

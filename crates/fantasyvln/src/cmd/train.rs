@@ -13,6 +13,10 @@ pub struct Args {
     /// Continue from the newest checkpoint under `train.out`.
     #[arg(long)]
     resume: bool,
+    /// With --resume: continue even if the config or the sample store differ from the run's
+    /// (`run.json`); each difference is printed.
+    #[arg(long, requires = "resume")]
+    allow_config_change: bool,
     /// Print the final report as JSON.
     #[arg(long)]
     json: bool,
@@ -27,6 +31,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             resume: args.resume,
             progress: !args.json,
             stop_after: None,
+            allow_config_change: args.allow_config_change,
         },
     )?;
     if args.json {

@@ -2,10 +2,13 @@
 //! training) and its ablation variants.
 
 pub mod algorithm;
+pub mod bounds;
 pub mod checkpoint;
+pub mod guard;
 pub mod loss;
 pub mod optim;
 pub mod plots;
+pub mod rundir;
 pub mod trainer;
 
 pub use algorithm::{

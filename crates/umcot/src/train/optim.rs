@@ -176,6 +176,8 @@ impl AdamW {
 
     /// Averages `grads` summed over `accumulation` micro-batches, clips the global norm to
     /// `max_norm` (if positive) and steps; returns the pre-clip norm of the averaged gradient.
+    /// A non-finite norm (a NaN or infinite gradient) skips the update entirely, so parameters
+    /// and moments stay finite; the caller sees the norm and decides (see `train::guard`).
     pub fn clipped_step(
         &mut self,
         grads: &Grads,
@@ -185,6 +187,9 @@ impl AdamW {
     ) -> Result<f64> {
         let acc = 1.0 / accumulation.max(1) as f64;
         let norm = Self::grad_norm(grads)? * acc;
+        if !norm.is_finite() {
+            return Ok(norm);
+        }
         let clip = if max_norm > 0.0 && norm > max_norm {
             max_norm / (norm + 1e-6)
         } else {

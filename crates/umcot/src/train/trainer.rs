@@ -100,6 +100,9 @@ pub struct TrainSettings {
     /// `cpu`, or `cuda` / `cuda:N` (a build with `--features cuda`; pair it with
     /// `model.dtype = "bf16"`).
     pub device: String,
+    /// Consecutive iterations with a NaN or infinite loss or gradient tolerated (their updates
+    /// skipped) before the run stops with an error; 0 stops at the first.
+    pub max_nonfinite_steps: usize,
 }
 
 /// The device a `train.device` value names.
@@ -139,6 +142,7 @@ impl Default for TrainSettings {
             checkpoint_every: 100,
             keep_checkpoints: 2,
             device: "cpu".into(),
+            max_nonfinite_steps: 0,
         }
     }
 }
@@ -188,7 +192,7 @@ impl TrainConfig {
         );
         ensure!(self.train.batch_size > 0, "train.batch_size must be > 0");
         ensure!(self.train.grad_accum > 0, "train.grad_accum must be > 0");
-        ensure!(self.train.lr > 0.0, "train.lr must be > 0");
+        super::bounds::check(self)?;
         ensure!(
             (0.0..1.0).contains(&self.train.warmup_ratio),
             "train.warmup_ratio must be in [0, 1)"
@@ -279,6 +283,8 @@ pub struct RunOptions {
     pub progress: bool,
     /// Stop after this many iterations of this process (as if interrupted), e.g. for tests.
     pub stop_after: Option<usize>,
+    /// Let `resume` continue a run recorded with another config or sample store.
+    pub allow_config_change: bool,
 }
 
 /// Runs (or resumes) a training run.
@@ -308,13 +314,10 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
 
     let ckpts = CheckpointDir::new(s.out.join("checkpoints"));
     let metrics_path = s.out.join("metrics.jsonl");
-    std::fs::create_dir_all(&s.out).with_context(|| format!("creating {}", s.out.display()))?;
-    let latest = if resume { ckpts.latest()? } else { None };
-    let (mut nav, mut state, opt_state) = match &latest {
-        Some(dir) => {
-            let (nav, st, tensors) = load_checkpoint(dir, &device)?;
-            (nav, st, Some(tensors))
-        }
+    let _lock = super::rundir::lock(&s.out, "train")?;
+    let latest = if resume { super::rundir::newest_intact(&ckpts, &device)? } else { None };
+    let (mut nav, mut state, opt_state) = match latest {
+        Some(c) => (c.nav, c.state, Some(c.optimizer)),
         None => {
             if !resume && ckpts.latest()?.is_some() {
                 bail!("{} already holds checkpoints: pass --resume to continue, or choose another train.out", s.out.display());
@@ -331,12 +334,14 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
             )
         }
     };
-    if latest.is_some() {
+    if opt_state.is_some() {
         ensure!(
             nav.spec == cfg.model,
             "the checkpoint's model spec differs from the config's [model]"
         );
     }
+    let resumed = opt_state.is_some().then_some(&state);
+    super::rundir::admit(&s.out, cfg, &store, resumed, run.allow_config_change)?;
     let mut opt = optimizer(nav.trainable(), s.lr, s.weight_decay, opt_state)?;
     truncate_metrics(&metrics_path, state.step)?;
 
@@ -368,6 +373,7 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
         .stop_after
         .map(|n| (state.step + n).min(s.steps))
         .unwrap_or(s.steps);
+    let mut guard = super::guard::NonFiniteGuard::new(s.max_nonfinite_steps);
     while state.step < stop_at {
         let t0 = Instant::now();
         let picks: Vec<usize> = (0..per_iter).map(|k| order.at(state.cursor + k)).collect();
@@ -398,6 +404,7 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
             &action_ids,
             settings,
         )?;
+        guard.check(state.step + 1, stats.loss, &stats.grad_norms)?;
         state.step += 1;
         state.cursor += per_iter;
         state.initial_loss.get_or_insert(stats.loss);
@@ -483,18 +490,6 @@ fn record(stats: &IterationStats, step: usize, lr: f64, samples_per_s: f64) -> S
     }
 }
 
-/// A checkpoint's model, run state and optimizer tensors (see [`save_checkpoint`]).
-pub(crate) fn load_checkpoint(
-    dir: &Path,
-    device: &Device,
-) -> Result<(NavModel, RunState, HashMap<String, Tensor>)> {
-    let nav = NavModel::load(&dir.join("model"), device)?;
-    let st: RunState = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)
-        .with_context(|| format!("{}/state.json", dir.display()))?;
-    let tensors = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)?;
-    Ok((nav, st, tensors))
-}
-
 /// AdamW over `params`, continuing from a checkpoint's optimizer tensors when given.
 pub(crate) fn optimizer(
     params: Vec<(String, candle_core::Var)>,
@@ -521,7 +516,9 @@ fn restore_optimizer(opt: &mut AdamW, t: HashMap<String, Tensor>) -> Result<()> 
     let steps = t
         .get("__steps")
         .context("optimizer.safetensors lacks __steps")?
-        .to_vec1::<i64>()?[0] as usize;
+        .to_vec1::<i64>()?
+        .first()
+        .map_or(0, |&n| n.max(0) as usize);
     let moments: BTreeMap<String, Tensor> = t.into_iter().filter(|(k, _)| k != "__steps").collect();
     opt.load_state(&moments, steps)
 }
@@ -533,6 +530,8 @@ pub(crate) fn save_checkpoint(
     state: &RunState,
     keep: usize,
 ) -> Result<()> {
+    let what = format!("refusing to checkpoint step {}", state.step);
+    super::guard::ensure_finite_params(&nav.trainable(), &what)?;
     ckpts.save(state.step, keep, |dir| {
         nav.save(&dir.join("model"))?;
         let (moments, steps) = opt.state();
