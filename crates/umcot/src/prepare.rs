@@ -87,6 +87,24 @@ impl PrepareOptions {
     }
 }
 
+impl PrepareOptions {
+    /// Checks the sizes a run allocates by (errors name the flag and the value).
+    pub fn validate(&self) -> Result<()> {
+        crate::store::check_image_size(self.image_size, "--image-size")?;
+        anyhow::ensure!(
+            (1..=1024).contains(&self.var_batch),
+            "--var-batch = {} is out of range (1..=1024)",
+            self.var_batch
+        );
+        anyhow::ensure!(
+            (1..=256).contains(&self.concurrency),
+            "--concurrency = {} is out of range (1..=256)",
+            self.concurrency
+        );
+        Ok(())
+    }
+}
+
 /// What a run did.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct PrepareReport {
@@ -174,6 +192,7 @@ pub fn run(
     encoder: &dyn FutureEncoder,
 ) -> Result<PrepareReport> {
     let t0 = Instant::now();
+    opts.validate()?;
     let ds = open_dataset(&opts.data)?;
     let root = std::fs::canonicalize(ds.root())
         .with_context(|| format!("resolving {}", ds.root().display()))?;
@@ -237,7 +256,7 @@ pub fn run(
                 let msg = format!("{e:#}");
                 tracing::warn!("skipping bad trajectory {}: {msg}", task.rel_dir);
                 store.record_failure(&task.rel_dir, &msg)?;
-                store.manifest_mut().counts.bad_trajectories += 1;
+                store.note_bad_trajectory(&task.rel_dir);
                 report.bad_trajectories += 1;
                 totals.bad += 1;
                 totals.trajectories += 1;
@@ -268,7 +287,7 @@ pub fn run(
         totals.annotated += r.annotated;
         totals.cached += r.annotations_cached;
         totals.failed += r.annotation_failures;
-        store.manifest_mut().counts.trajectories += 1;
+        store.note_trajectory(&task.rel_dir);
         store.write_manifest()?;
         progress.update(&totals);
     }

@@ -20,7 +20,7 @@ use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{bail, Context, Result};
 use lhvln::Action;
 use serde::{Deserialize, Serialize};
 
@@ -28,6 +28,18 @@ use crate::prompt::{build_answer, build_user_prompt, Mode, PromptInput, WINDOW_S
 
 /// Version of the store layout written in the manifest.
 pub const STORE_VERSION: u32 = 1;
+
+/// Largest side of a stored image (`prepare --image-size`, a manifest's `image_size`).
+pub const MAX_IMAGE_SIZE: u32 = 2048;
+
+/// Checks a stored-image side: 0 (keep the source size) or 16..=[`MAX_IMAGE_SIZE`]; the error
+/// names `what` (the flag or the file's field) and the value.
+pub fn check_image_size(size: u32, what: &str) -> Result<()> {
+    if size != 0 && !(16..=MAX_IMAGE_SIZE).contains(&size) {
+        bail!("{what} = {size} is out of range (0 = source size, or 16..={MAX_IMAGE_SIZE} pixels)");
+    }
+    Ok(())
+}
 
 /// File names inside a store.
 pub const MANIFEST: &str = "manifest.json";
@@ -288,6 +300,10 @@ impl SampleStore {
                 manifest.version
             );
         }
+        check_image_size(
+            manifest.image_size,
+            &format!("{}: field \"image_size\"", mpath.display()),
+        )?;
         let samples = read_samples(&dir.join(SAMPLES))?;
         Ok(SampleStore {
             dir,
@@ -412,31 +428,8 @@ pub fn repair_jsonl_tail(path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Writes `bytes` to `path` atomically (temp file in the same folder, fsync, rename).
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path
-        .parent()
-        .ok_or_else(|| anyhow!("{} has no parent folder", path.display()))?;
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let tmp = dir.join(format!(
-        ".{}.tmp{}-{}",
-        path.file_name().and_then(|n| n.to_str()).unwrap_or("file"),
-        std::process::id(),
-        COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
-    ));
-    let mut f = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    f.write_all(bytes)
-        .and_then(|_| f.sync_all())
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    // Make the rename itself durable.
-    if let Ok(d) = File::open(dir) {
-        let _ = d.sync_all();
-    }
-    Ok(())
-}
+/// Writes `bytes` to `path` atomically (the workspace's one helper, [`durable::write_atomic`]).
+pub use durable::write_atomic;
 
 /// An append-only JSONL log, fsynced after every append.
 pub struct JsonlAppender {
@@ -473,6 +466,30 @@ impl JsonlAppender {
     }
 }
 
+/// The `what` of every line of a failure log (the trajectories recorded as bad); a missing file
+/// is an empty set, a bad line an error naming the file and line.
+fn read_failed_trajectories(path: &Path) -> Result<HashSet<String>> {
+    let mut out = HashSet::new();
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(out);
+    };
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let v: serde_json::Value = match serde_json::from_str(line) {
+            Ok(v) => v,
+            // A torn last line of a killed run is repaired when the log is reopened.
+            Err(_) if i + 1 == text.lines().count() && !text.ends_with('\n') => continue,
+            Err(e) => bail!("{} line {}: {e}", path.display(), i + 1),
+        };
+        if let Some(w) = v.get("what").and_then(|w| w.as_str()) {
+            out.insert(w.to_string());
+        }
+    }
+    Ok(out)
+}
+
 /// A sample store opened for writing (a fresh one, or resuming an interrupted one).
 pub struct StoreWriter {
     dir: PathBuf,
@@ -482,6 +499,12 @@ pub struct StoreWriter {
     done: HashSet<String>,
     failed: HashSet<String>,
     images: HashSet<String>,
+    /// Trajectories counted in the manifest (task dirs), sliced and bad: a resumed run that
+    /// sees one again does not count it twice.
+    sliced: HashSet<String>,
+    bad: HashSet<String>,
+    /// The store's exclusive lock: one writer at a time.
+    _lock: durable::OutputLock,
 }
 
 impl StoreWriter {
@@ -490,14 +513,20 @@ impl StoreWriter {
     pub fn create_or_resume(dir: &Path, mut manifest: Manifest) -> Result<StoreWriter> {
         std::fs::create_dir_all(dir.join("images"))
             .with_context(|| format!("creating {}", dir.display()))?;
+        let lock = durable::OutputLock::dir(dir, "prepare")?;
+        durable::remove_temps(dir)?;
         let mpath = dir.join(MANIFEST);
         let mut done = HashSet::new();
         let mut failed = HashSet::new();
+        let mut sliced = HashSet::new();
+        let mut bad = HashSet::new();
         if mpath.is_file() {
             let old = SampleStore::open(dir)?;
             old.manifest.compatible(&manifest)?;
             manifest.counts = old.manifest.counts.clone();
+            bad = read_failed_trajectories(&dir.join(FAILURES))?;
             for s in old.samples() {
+                sliced.insert(s.task_dir.clone());
                 done.insert(s.slice_id.clone());
                 if s.tcot.is_none() && s.tcot_error.is_some() {
                     failed.insert(s.slice_id.clone());
@@ -510,11 +539,15 @@ impl StoreWriter {
             c.augmented = c.samples - c.slices;
             c.tcot = old.iter().filter(|s| s.tcot.is_some()).count();
             c.tcot_failed = failed.len();
+            bad.retain(|t| !sliced.contains(t));
+            c.trajectories = sliced.len();
+            c.bad_trajectories = bad.len();
         }
         repair_jsonl_tail(&dir.join(SAMPLES))?;
         let mut images = HashSet::new();
         if let Ok(rd) = std::fs::read_dir(dir.join("images")) {
             for sub in rd.flatten() {
+                durable::remove_temps(&sub.path())?;
                 if let Ok(rd2) = std::fs::read_dir(sub.path()) {
                     for f in rd2.flatten() {
                         let name = f.file_name().to_string_lossy().to_string();
@@ -535,6 +568,9 @@ impl StoreWriter {
             done,
             failed,
             images,
+            sliced,
+            bad,
+            _lock: lock,
         };
         w.write_manifest()?;
         Ok(w)
@@ -626,6 +662,26 @@ impl StoreWriter {
     pub fn record_failure(&mut self, what: &str, error: &str) -> Result<()> {
         self.failures
             .append(&[serde_json::json!({"what": what, "error": error})])
+    }
+
+    /// Counts the trajectory `task_dir` as sliced (once per store, however many runs see it).
+    pub fn note_trajectory(&mut self, task_dir: &str) {
+        self.bad.remove(task_dir);
+        self.sliced.insert(task_dir.to_string());
+        self.recount_trajectories();
+    }
+
+    /// Counts the trajectory `task_dir` as bad (once per store; see [`Self::record_failure`]).
+    pub fn note_bad_trajectory(&mut self, task_dir: &str) {
+        if !self.sliced.contains(task_dir) {
+            self.bad.insert(task_dir.to_string());
+        }
+        self.recount_trajectories();
+    }
+
+    fn recount_trajectories(&mut self) {
+        self.manifest.counts.trajectories = self.sliced.len();
+        self.manifest.counts.bad_trajectories = self.bad.len();
     }
 
     /// Rewrites `manifest.json` atomically.

@@ -526,16 +526,12 @@ fn bad_input_is_a_clear_error_or_a_recorded_failure() {
         failures.contains("step folders but task.json has"),
         "{failures}"
     );
-    // no temporary files left behind by the atomic writes
+    // no temporary files left behind by the atomic writes (`.lock` is the store's lock file)
     let tmp: Vec<_> = walk(&out)
         .into_iter()
         .filter(|p| {
-            Path::new(p)
-                .file_name()
-                .unwrap()
-                .to_str()
-                .unwrap()
-                .starts_with('.')
+            let name = Path::new(p).file_name().unwrap().to_str().unwrap();
+            name.starts_with('.') && name != ".lock"
         })
         .collect();
     assert!(tmp.is_empty(), "{tmp:?}");
