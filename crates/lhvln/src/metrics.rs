@@ -11,6 +11,9 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 use crate::episode::{EpisodeKind, Robot};
 
+/// Largest step count a record may hold (per entry; sums of a record stay far from overflow).
+pub const MAX_COUNT: i64 = 1_000_000_000;
+
 /// One episode's outcome: one line of `results.jsonl` (spec `lhvln.md` section 3.1).
 ///
 /// Non-finite distances (an unreachable target) are written as `null` and read back as `+inf`.
@@ -56,9 +59,53 @@ fn de_dists<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
 }
 
 impl EpisodeRecord {
-    /// Checks the shape the upstream code relies on (it would crash or divide by zero otherwise).
+    /// Checks what a record of the evaluation loop can be, so that no impossible record is
+    /// scored: at least one subtask; per-subtask lists of one length; per-stage lists no longer
+    /// than the subtasks; counts within `0..=MAX_COUNT` (sums cannot overflow); distances
+    /// non-negative (`null`, an unreachable target, reads as `+inf` and is kept, as upstream).
     pub fn validate(&self) -> anyhow::Result<()> {
         let n = self.successes.len();
+        if n == 0 {
+            bail!("episode {:?}: no subtasks (successes is empty)", self.episode);
+        }
+        for (field, len) in [
+            ("navigation_steps", self.navigation_steps.len()),
+            ("navigation_errors", self.navigation_errors.len()),
+            ("gt_path", self.gt_path.len()),
+        ] {
+            if len > n {
+                bail!(
+                    "episode {:?}: {field} has {len} entries for {n} subtasks",
+                    self.episode
+                );
+            }
+        }
+        for (field, v) in [
+            ("navigation_steps", &self.navigation_steps),
+            ("gt_step", &self.gt_step),
+        ] {
+            if let Some((i, x)) = v
+                .iter()
+                .enumerate()
+                .find(|(_, x)| !(0..=MAX_COUNT).contains(*x))
+            {
+                bail!(
+                    "episode {:?}: {field}[{i}] = {x} is out of range (0..={MAX_COUNT})",
+                    self.episode
+                );
+            }
+        }
+        for (field, v) in [
+            ("navigation_errors", &self.navigation_errors),
+            ("gt_path", &self.gt_path),
+        ] {
+            if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| !(**x >= 0.0)) {
+                bail!(
+                    "episode {:?}: {field}[{i}] = {x} is not a distance (must be >= 0)",
+                    self.episode
+                );
+            }
+        }
         if self.oracle_successes.len() != n || self.gt_step.len() != n {
             bail!(
                 "episode {:?}: successes, oracle_successes and gt_step have different lengths ({n}, {}, {})",

@@ -9,10 +9,13 @@ use anyhow::Context;
 
 use crate::metrics::EpisodeRecord;
 
-/// Reads every record of a results file (blank lines are skipped).
+/// Reads every record of a results file (blank lines are skipped). Each record is validated
+/// ([`EpisodeRecord::validate`]); errors name the file and the line. An episode may appear more
+/// than once (files of several runs concatenated are scored as one set, as upstream does).
 pub fn read_results(path: &Path) -> anyhow::Result<Vec<EpisodeRecord>> {
     let f = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
     let mut out = Vec::new();
+
     for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
         let line = line.with_context(|| format!("reading {} line {}", path.display(), i + 1))?;
         if line.trim().is_empty() {
@@ -32,6 +35,8 @@ pub fn read_results(path: &Path) -> anyhow::Result<Vec<EpisodeRecord>> {
 pub struct ResultsWriter {
     path: PathBuf,
     file: std::fs::File,
+    /// Where [`ResultsWriter::commit`] moves a staged file.
+    publish: Option<PathBuf>,
 }
 
 impl ResultsWriter {
@@ -45,7 +50,39 @@ impl ResultsWriter {
         Ok(ResultsWriter {
             path: path.to_path_buf(),
             file,
+            publish: None,
         })
+    }
+
+    /// Starts a fresh results file for `path` without touching `path` itself: records go to a
+    /// staging file beside it (`.<name>.partial`), which [`ResultsWriter::commit`] renames over
+    /// `path`. A run that fails before then leaves an earlier `path` as it was.
+    pub fn create_staged(path: &Path) -> anyhow::Result<ResultsWriter> {
+        let name = path
+            .file_name()
+            .with_context(|| format!("{} has no file name", path.display()))?
+            .to_string_lossy();
+        let staging = path.with_file_name(format!(".{name}.partial"));
+        let mut w = ResultsWriter::create(&staging)?;
+        w.publish = Some(path.to_path_buf());
+        Ok(w)
+    }
+
+    /// Publishes a staged file at its final path (atomically, durably); a no-op for a file
+    /// written in place (`create`, `resume`). Returns the final path.
+    pub fn commit(self) -> anyhow::Result<PathBuf> {
+        let Some(dst) = self.publish else {
+            return Ok(self.path);
+        };
+        self.file
+            .sync_all()
+            .with_context(|| format!("syncing {}", self.path.display()))?;
+        std::fs::rename(&self.path, &dst)
+            .with_context(|| format!("renaming {} to {}", self.path.display(), dst.display()))?;
+        if let Some(dir) = dst.parent().filter(|p| !p.as_os_str().is_empty()) {
+            durable::sync_dir(dir);
+        }
+        Ok(dst)
     }
 
     /// Opens an existing file to append to (creating it if absent) and returns the episode ids it
@@ -79,6 +116,7 @@ impl ResultsWriter {
             ResultsWriter {
                 path: path.to_path_buf(),
                 file,
+                publish: None,
             },
             done,
         ))

@@ -362,3 +362,61 @@ fn not_a_dataset() {
     let e = err_of(Dataset::open(tmp.path()));
     assert!(e.contains("not an LH-VLN dataset"), "{e}");
 }
+
+fn trial_of(root: &Path) -> std::path::PathBuf {
+    root.join("task/batch_7/2").join(INSTR).join("success/trial_1")
+}
+
+#[test]
+fn a_step_folder_contradicting_task_json_is_an_error_naming_both() {
+    let tmp = tempfile::tempdir().unwrap();
+    miniature(tmp.path(), "move_forward");
+    let trial = trial_of(tmp.path());
+    // A valid action name, but not the one task.json gives this state.
+    std::fs::rename(
+        trial.join("1_turn_left_for_vacuum cleaner"),
+        trial.join("1_turn_right_for_vacuum cleaner"),
+    )
+    .unwrap();
+    let ds = Dataset::open(tmp.path()).unwrap();
+    let t = ds.lh_tasks(Split::Test).unwrap().remove(0);
+    let e = err_of(ds.trajectory(&t));
+    assert!(
+        e.contains("1_turn_right_for_vacuum cleaner")
+            && e.contains("turn_left")
+            && e.contains("task.json"),
+        "{e}"
+    );
+}
+
+#[cfg(unix)]
+#[test]
+fn a_task_folder_name_that_is_not_utf8_is_an_error_naming_it() {
+    use std::os::unix::ffi::OsStrExt;
+    let tmp = tempfile::tempdir().unwrap();
+    miniature(tmp.path(), "move_forward");
+    let n_dir = tmp.path().join("task/batch_7/2");
+    let bad = n_dir.join(std::ffi::OsStr::from_bytes(b"Go to the \xff table"));
+    std::fs::create_dir_all(&bad).unwrap();
+    std::fs::copy(n_dir.join(INSTR).join("config.json"), bad.join("config.json")).unwrap();
+    let e = err_of(Dataset::open(tmp.path()).unwrap().lh_tasks(Split::All));
+    assert!(e.contains("not valid UTF-8") && e.contains("batch_7/2"), "{e}");
+}
+
+#[cfg(unix)]
+#[test]
+fn a_symlinked_task_folder_is_read_like_a_real_one_and_a_dangling_link_is_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    miniature(tmp.path(), "move_forward");
+    let n_dir = tmp.path().join("task/batch_7/2");
+    let elsewhere = tmp.path().join("elsewhere");
+    std::fs::rename(n_dir.join(INSTR), &elsewhere).unwrap();
+    std::os::unix::fs::symlink(&elsewhere, n_dir.join(INSTR)).unwrap();
+    let ds = Dataset::open(tmp.path()).unwrap();
+    let tasks = ds.lh_tasks(Split::Test).unwrap();
+    assert_eq!(tasks.len(), 1);
+    assert_eq!(ds.trajectory(&tasks[0]).unwrap().len(), FOLDERS.len());
+    std::os::unix::fs::symlink(tmp.path().join("nowhere"), n_dir.join("Go nowhere")).unwrap();
+    let e = err_of(ds.lh_tasks(Split::All));
+    assert!(e.contains("Go nowhere") && e.contains("symbolic link"), "{e}");
+}

@@ -184,6 +184,16 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     }
     .validate()
     .context("--temperature")?;
+    anyhow::ensure!(
+        (1..=lhvln::metrics::MAX_COUNT as usize).contains(&args.max_steps),
+        "--max-steps = {} is out of range (1..={})",
+        args.max_steps,
+        lhvln::metrics::MAX_COUNT
+    );
+    if let Some(j) = args.jobs {
+        anyhow::ensure!((1..=256).contains(&j), "--jobs = {j} is out of range (1..=256)");
+    }
+    let _lock = durable::OutputLock::file(&args.out, "eval")?;
     let dataset = Dataset::open(&args.data)?;
     let mut episodes = dataset
         .episodes(split, args.step_tasks)
@@ -194,7 +204,9 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     let (mut writer, done) = if args.resume {
         ResultsWriter::resume(&args.out)?
     } else {
-        (ResultsWriter::create(&args.out)?, Default::default())
+        // A fresh run publishes its file only once it has finished: an earlier file at --out
+        // survives a run that fails.
+        (ResultsWriter::create_staged(&args.out)?, Default::default())
     };
     let todo: Vec<Episode> = episodes
         .iter()
@@ -255,6 +267,8 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         &on_record,
     )?;
     bar.finish_and_clear();
+    drop(writer_cell);
+    writer.commit()?;
 
     let all = lhvln::results::read_results(&args.out)?;
     print_buckets(&all, args.json, args.isr.into())?;

@@ -44,6 +44,7 @@ pub fn print_buckets(
     json: bool,
     isr: IsrMode,
 ) -> anyhow::Result<()> {
+    note_unreachable(records);
     let buckets = compute_buckets(records, isr);
     if json {
         println!(
@@ -54,6 +55,32 @@ pub fn print_buckets(
         print!("{}", format_table(&buckets));
     }
     Ok(())
+}
+
+/// Says on stderr which records hold an unreachable (`null`, infinite) distance: NE, TAR and the
+/// score of their buckets are then undefined (`null` in JSON, `inf`/`NaN` in the table), as
+/// in LH-VLN's `NavigationMetrics`, rather than silently so.
+fn note_unreachable(records: &[lhvln::EpisodeRecord]) {
+    let ids: Vec<&str> = records
+        .iter()
+        .filter(|r| {
+            r.navigation_errors
+                .iter()
+                .chain(&r.gt_path)
+                .any(|d| !d.is_finite())
+        })
+        .map(|r| r.episode.as_str())
+        .collect();
+    if !ids.is_empty() {
+        let shown: Vec<&str> = ids.iter().take(5).copied().collect();
+        eprintln!(
+            "note: {} record(s) hold an unreachable (null) distance ({}{}): NE, TAR and the score \
+             of their buckets are undefined, as upstream",
+            ids.len(),
+            shown.join(", "),
+            if ids.len() > shown.len() { ", ..." } else { "" }
+        );
+    }
 }
 
 /// Runs `fantasyvln metrics`.

@@ -134,9 +134,7 @@ fn sorted_batches(dir: &Path, suffix: &str) -> anyhow::Result<Vec<(String, PathB
         return Ok(Vec::new());
     }
     let mut out = Vec::new();
-    for e in std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))? {
-        let e = e?;
-        let name = e.file_name().to_string_lossy().to_string();
+    for (name, path, _) in sorted_children(dir)? {
         let Some(stem) = name.strip_suffix(suffix) else {
             continue;
         };
@@ -146,22 +144,39 @@ fn sorted_batches(dir: &Path, suffix: &str) -> anyhow::Result<Vec<(String, PathB
         else {
             continue;
         };
-        out.push((n, stem.to_string(), e.path()));
+        out.push((n, stem.to_string(), path));
     }
     out.sort();
     Ok(out.into_iter().map(|(_, s, p)| (s, p)).collect())
 }
 
+/// The entries of `dir` sorted by name, with whether each is a folder. Symbolic links are
+/// followed (a linked task or step folder counts like a real one; a dangling link is an error
+/// naming it), and a name that is not valid UTF-8 is an error naming it: ids are built from
+/// names, so a lossy conversion could merge two folders into one id.
 fn sorted_children(dir: &Path) -> anyhow::Result<Vec<(String, PathBuf, bool)>> {
     let mut out = Vec::new();
     for e in std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))? {
         let e = e.with_context(|| format!("listing {}", dir.display()))?;
-        let is_dir = e.file_type()?.is_dir();
-        out.push((
-            e.file_name().to_string_lossy().to_string(),
-            e.path(),
-            is_dir,
-        ));
+        let path = e.path();
+        let name = e.file_name().into_string().map_err(|raw| {
+            anyhow::anyhow!(
+                "{}: the name {:?} is not valid UTF-8 (rename it)",
+                dir.display(),
+                raw
+            )
+        })?;
+        let ft = e
+            .file_type()
+            .with_context(|| format!("reading the type of {}", path.display()))?;
+        let is_dir = if ft.is_symlink() {
+            std::fs::metadata(&path)
+                .with_context(|| format!("{}: a symbolic link to nothing", path.display()))?
+                .is_dir()
+        } else {
+            ft.is_dir()
+        };
+        out.push((name, path, is_dir));
     }
     out.sort();
     Ok(out)
@@ -287,6 +302,7 @@ impl Dataset {
                 record.num_states()
             );
         }
+        check_folders_match(&trial_dir(&task.dir), &folders, record)?;
         let mut out = Vec::with_capacity(folders.len());
         let states = record
             .trials
@@ -309,7 +325,8 @@ impl Dataset {
         Ok(out)
     }
 
-    /// Step-task files of the split (by the scene of each task).
+    /// Step-task files of the split (by the scene of each task). A file whose name is not
+    /// valid UTF-8 is an error naming it.
     pub fn step_tasks(&self, split: Split) -> anyhow::Result<Vec<StepTaskEntry>> {
         let mut files = Vec::new();
         for (batch, bdir) in sorted_batches(&self.root.join("step_task"), "")? {
@@ -391,6 +408,32 @@ impl Dataset {
         }
         Ok(out)
     }
+}
+
+/// Each step folder must carry the step and the action `task.json` gives its state (the
+/// actions are taken from `task.json`; a folder that contradicts it is an error naming both).
+fn check_folders_match(
+    dir: &Path,
+    folders: &[(StepFolder, PathBuf)],
+    record: &TaskRecord,
+) -> anyhow::Result<()> {
+    let expected = super::writer::step_folders_for(record);
+    for ((got, path), want) in folders.iter().zip(&expected) {
+        if got.step != want.step || got.action != want.action {
+            bail!(
+                "{}: step folder {:?} says step {} action {:?}, but task.json gives this state \
+                 step {} action {:?} (expected a folder named {:?})",
+                dir.display(),
+                path.file_name().unwrap_or_default(),
+                got.step,
+                got.action.name(),
+                want.step,
+                want.action.name(),
+                want.name()
+            );
+        }
+    }
+    Ok(())
 }
 
 fn lh_episode(
