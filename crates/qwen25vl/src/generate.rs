@@ -5,7 +5,7 @@
 use crate::model::Qwen25VL;
 use crate::text::KvCache;
 use crate::vision::Grid;
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use candle_core::{DType, Tensor};
 use rand::{Rng, SeedableRng};
 
@@ -97,6 +97,17 @@ pub fn select_token(
         }
         v = masked;
     }
+    // A NaN or +inf logit (a diverged model) has no arg-max and no distribution: say so
+    // rather than return token 0 or panic while sorting.
+    if let Some(i) = v.iter().position(|x| x.is_nan() || *x == f32::INFINITY) {
+        bail!(
+            "logit of token {i} is {}: the model's output is not finite (diverged weights?)",
+            v[i]
+        );
+    }
+    if !v.iter().any(|x| x.is_finite()) {
+        bail!("every candidate logit is -inf: no token can be chosen");
+    }
     match sampling {
         Sampling::Greedy => {
             // First maximum, like torch.argmax.
@@ -122,7 +133,7 @@ pub fn select_token(
                 .filter(|p| p.1 > 0.0)
                 .collect();
             let total: f64 = probs.iter().map(|p| p.1).sum();
-            probs.sort_by(|a, b| b.1.partial_cmp(&a.1).unwrap().then(a.0.cmp(&b.0)));
+            probs.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
             let mut keep = 0;
             let mut cum = 0.0;
             for p in &probs {
@@ -141,7 +152,10 @@ pub fn select_token(
                     return Ok(p.0 as u32);
                 }
             }
-            Ok(probs.last().unwrap().0 as u32)
+            probs
+                .last()
+                .map(|p| p.0 as u32)
+                .context("no token has a positive probability")
         }
     }
 }

@@ -33,7 +33,7 @@ Visual Imagination: describe what the robot will see after these actions.\n\
 Do not write action tokens such as <|forward|>, do not write an <answer> block, and output nothing outside <think>...</think>.";
 
 /// Settings of the `openai` annotator.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct OpenAiConfig {
     /// Base URL (`http://host:port/v1`) or the full `.../chat/completions` URL.
     pub endpoint: String,
@@ -51,6 +51,25 @@ pub struct OpenAiConfig {
     pub max_backoff: Duration,
     /// Sampling temperature.
     pub temperature: f64,
+}
+
+/// Shows every field but the API key, which is only said to be set or not.
+impl std::fmt::Debug for OpenAiConfig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OpenAiConfig")
+            .field("endpoint", &self.endpoint)
+            .field("model", &self.model)
+            .field(
+                "api_key",
+                &self.api_key.as_ref().map(|_| "<redacted>"),
+            )
+            .field("timeout", &self.timeout)
+            .field("max_attempts", &self.max_attempts)
+            .field("backoff", &self.backoff)
+            .field("max_backoff", &self.max_backoff)
+            .field("temperature", &self.temperature)
+            .finish()
+    }
 }
 
 impl OpenAiConfig {
@@ -257,5 +276,18 @@ impl Annotator for OpenAiAnnotator {
             }
             f => f,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn debug_never_shows_the_api_key() {
+        let mut c = OpenAiConfig::new("http://127.0.0.1:1/v1", "m");
+        c.api_key = Some("sk-secret-123".into());
+        let shown = format!("{c:?}");
+        assert!(!shown.contains("sk-secret-123") && shown.contains("<redacted>"), "{shown}");
     }
 }
