@@ -100,6 +100,18 @@ impl VqVaeConfig {
         if self.ch_mult.is_empty() {
             bail!("vqvae config: ch_mult is empty");
         }
+        for (field, value, max) in [
+            ("ch", self.ch, 1024),
+            ("z_channels", self.z_channels, 1024),
+            ("num_res_blocks", self.num_res_blocks, 16),
+        ] {
+            if !(1..=max).contains(&value) {
+                bail!("vqvae config: {field} = {value} is out of range (1..={max})");
+            }
+        }
+        if let Some(m) = self.ch_mult.iter().find(|&&m| !(1..=16).contains(&m)) {
+            bail!("vqvae config: ch_mult entry {m} is out of range (1..=16)");
+        }
         for (i, m) in self.ch_mult.iter().enumerate() {
             if !(self.ch * m).is_multiple_of(32) {
                 bail!("vqvae config: width ch*ch_mult[{i}] = {} is not a multiple of 32 (GroupNorm groups)", self.ch * m);
@@ -113,6 +125,13 @@ impl VqVaeConfig {
             );
         }
         check_patch_nums(&self.patch_nums).context("vqvae config")?;
+        if self.image_size() > 4096 {
+            bail!(
+                "vqvae config: image side {} (last scale x 2^{}) is more than 4096",
+                self.image_size(),
+                self.ch_mult.len() - 1
+            );
+        }
         if !(self.quant_resi.is_finite() && (0.0..=1.0).contains(&self.quant_resi.abs())) {
             bail!(
                 "vqvae config: quant_resi {} must be a finite number in [-1, 1]",

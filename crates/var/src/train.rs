@@ -133,6 +133,16 @@ pub fn train(
     mut on_step: impl FnMut(&StepStats) -> bool,
 ) -> Result<VarMap> {
     opts.cfg.validate()?;
+    if !(1..=4096).contains(&opts.batch) {
+        bail!("batch = {} is out of range (1..=4096)", opts.batch);
+    }
+    if !(opts.lr.is_finite() && opts.lr > 0.0 && opts.weight_decay.is_finite()) {
+        bail!(
+            "lr = {} and weight_decay = {} must be finite (lr > 0)",
+            opts.lr,
+            opts.weight_decay
+        );
+    }
     if images.is_empty() {
         bail!("no training images");
     }
