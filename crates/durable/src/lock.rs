@@ -114,7 +114,10 @@ mod tests {
         let out = dir.path().join("run");
         let first = OutputLock::dir(&out, "train")?;
         let err = format!("{:#}", OutputLock::dir(&out, "train").unwrap_err());
-        assert!(err.contains(&format!("process {}", std::process::id())), "{err}");
+        assert!(
+            err.contains(&format!("process {}", std::process::id())),
+            "{err}"
+        );
         assert!(err.contains("run"), "{err}");
         drop(first);
         let _again = OutputLock::dir(&out, "train")?;

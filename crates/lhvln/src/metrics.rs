@@ -66,7 +66,10 @@ impl EpisodeRecord {
     pub fn validate(&self) -> anyhow::Result<()> {
         let n = self.successes.len();
         if n == 0 {
-            bail!("episode {:?}: no subtasks (successes is empty)", self.episode);
+            bail!(
+                "episode {:?}: no subtasks (successes is empty)",
+                self.episode
+            );
         }
         for (field, len) in [
             ("navigation_steps", self.navigation_steps.len()),
@@ -99,7 +102,7 @@ impl EpisodeRecord {
             ("navigation_errors", &self.navigation_errors),
             ("gt_path", &self.gt_path),
         ] {
-            if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| !(**x >= 0.0)) {
+            if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| x.is_nan() || **x < 0.0) {
                 bail!(
                     "episode {:?}: {field}[{i}] = {x} is not a distance (must be >= 0)",
                     self.episode

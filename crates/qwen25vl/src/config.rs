@@ -272,15 +272,27 @@ impl Config {
             ("num_hidden_layers", t.num_hidden_layers, 1024),
             ("num_attention_heads", t.num_attention_heads, 1024),
             ("num_key_value_heads", t.num_key_value_heads, 1024),
-            ("max_position_embeddings", t.max_position_embeddings, 1 << 24),
+            (
+                "max_position_embeddings",
+                t.max_position_embeddings,
+                1 << 24,
+            ),
             ("vision_config.depth", v.depth, 1024),
             ("vision_config.hidden_size", v.hidden_size, 1 << 16),
-            ("vision_config.intermediate_size", v.intermediate_size, 1 << 18),
+            (
+                "vision_config.intermediate_size",
+                v.intermediate_size,
+                1 << 18,
+            ),
             ("vision_config.num_heads", v.num_heads, 1024),
             ("vision_config.in_channels", v.in_channels, 16),
             ("vision_config.patch_size", v.patch_size, 1024),
             ("vision_config.spatial_merge_size", v.spatial_merge_size, 64),
-            ("vision_config.temporal_patch_size", v.temporal_patch_size, 64),
+            (
+                "vision_config.temporal_patch_size",
+                v.temporal_patch_size,
+                64,
+            ),
             ("vision_config.window_size", v.window_size, 1 << 16),
         ] {
             if !(1..=max).contains(&value) {

@@ -165,7 +165,10 @@ impl ImageProcessor {
             }
         }
         if p.image_std.contains(&0.0) {
-            bail!("preprocessor `image_std` {:?} has a zero entry", p.image_std);
+            bail!(
+                "preprocessor `image_std` {:?} has a zero entry",
+                p.image_std
+            );
         }
         Ok(p)
     }

@@ -134,7 +134,10 @@ impl ModelSpec {
     /// Checks the ranges of the numbers (what a config or checkpoint file may hold); the error
     /// names the field and the value.
     pub fn validate(&self) -> Result<()> {
-        self.clone().checked().map(|_| ()).map_err(anyhow::Error::msg)
+        self.clone()
+            .checked()
+            .map(|_| ())
+            .map_err(anyhow::Error::msg)
     }
 
     fn checked(self) -> std::result::Result<ModelSpec, String> {

@@ -31,8 +31,8 @@ use crate::train::checkpoint::{write_atomic, CheckpointDir};
 use crate::train::loss::masked_ce;
 use crate::train::optim::{CosineSchedule, Grads};
 use crate::train::trainer::{
-    device, optimizer, progress_bar, save_checkpoint, truncate_metrics,
-    EpochOrder, RunOptions, RunState,
+    device, optimizer, progress_bar, save_checkpoint, truncate_metrics, EpochOrder, RunOptions,
+    RunState,
 };
 
 /// The question prefix: the navigation prompt's own line for the three current views, so the

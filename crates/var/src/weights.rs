@@ -99,5 +99,7 @@ pub fn expect_shape(
 
 /// Writes `tensors` to `path` as safetensors atomically (temp file, fsync, rename).
 pub fn save_safetensors_atomic(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
-    durable::write_atomic_with(path, |tmp| Ok(candle_core::safetensors::save(tensors, tmp)?))
+    durable::write_atomic_with(path, |tmp| {
+        Ok(candle_core::safetensors::save(tensors, tmp)?)
+    })
 }

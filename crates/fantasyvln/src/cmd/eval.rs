@@ -191,7 +191,10 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         lhvln::metrics::MAX_COUNT
     );
     if let Some(j) = args.jobs {
-        anyhow::ensure!((1..=256).contains(&j), "--jobs = {j} is out of range (1..=256)");
+        anyhow::ensure!(
+            (1..=256).contains(&j),
+            "--jobs = {j} is out of range (1..=256)"
+        );
     }
     let _lock = durable::OutputLock::file(&args.out, "eval")?;
     let dataset = Dataset::open(&args.data)?;
@@ -267,7 +270,6 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         &on_record,
     )?;
     bar.finish_and_clear();
-    drop(writer_cell);
     writer.commit()?;
 
     let all = lhvln::results::read_results(&args.out)?;

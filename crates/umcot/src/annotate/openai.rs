@@ -59,10 +59,7 @@ impl std::fmt::Debug for OpenAiConfig {
         f.debug_struct("OpenAiConfig")
             .field("endpoint", &self.endpoint)
             .field("model", &self.model)
-            .field(
-                "api_key",
-                &self.api_key.as_ref().map(|_| "<redacted>"),
-            )
+            .field("api_key", &self.api_key.as_ref().map(|_| "<redacted>"))
             .field("timeout", &self.timeout)
             .field("max_attempts", &self.max_attempts)
             .field("backoff", &self.backoff)
@@ -288,6 +285,9 @@ mod tests {
         let mut c = OpenAiConfig::new("http://127.0.0.1:1/v1", "m");
         c.api_key = Some("sk-secret-123".into());
         let shown = format!("{c:?}");
-        assert!(!shown.contains("sk-secret-123") && shown.contains("<redacted>"), "{shown}");
+        assert!(
+            !shown.contains("sk-secret-123") && shown.contains("<redacted>"),
+            "{shown}"
+        );
     }
 }

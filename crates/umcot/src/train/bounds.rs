@@ -22,7 +22,10 @@ pub fn check(cfg: &TrainConfig) -> Result<()> {
     finite_in("train.weight_decay", t.weight_decay, 0.0, 1e3)?;
     finite_in("train.max_grad_norm", t.max_grad_norm, 0.0, f64::MAX)?;
     if t.steps > MAX_STEPS {
-        bail!("train.steps = {} is out of range (1..={MAX_STEPS})", t.steps);
+        bail!(
+            "train.steps = {} is out of range (1..={MAX_STEPS})",
+            t.steps
+        );
     }
     let per_iter = t.batch_size.saturating_mul(t.grad_accum);
     if per_iter > MAX_SAMPLES_PER_ITERATION {

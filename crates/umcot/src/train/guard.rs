@@ -89,7 +89,10 @@ mod tests {
         g.check(3, 1.0, &[0.5]).unwrap();
         g.check(4, 1.0, &[f64::INFINITY]).unwrap();
         let e = g.check(5, f64::NAN, &[f64::NAN]).unwrap_err().to_string();
-        assert!(e.contains("step 5") && e.contains("max_nonfinite_steps = 1"), "{e}");
+        assert!(
+            e.contains("step 5") && e.contains("max_nonfinite_steps = 1"),
+            "{e}"
+        );
         let mut strict = NonFiniteGuard::new(0);
         assert!(strict.check(1, f64::NAN, &[]).is_err());
     }

@@ -315,7 +315,11 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
     let ckpts = CheckpointDir::new(s.out.join("checkpoints"));
     let metrics_path = s.out.join("metrics.jsonl");
     let _lock = super::rundir::lock(&s.out, "train")?;
-    let latest = if resume { super::rundir::newest_intact(&ckpts, &device)? } else { None };
+    let latest = if resume {
+        super::rundir::newest_intact(&ckpts, &device)?
+    } else {
+        None
+    };
     let (mut nav, mut state, opt_state) = match latest {
         Some(c) => (c.nav, c.state, Some(c.optimizer)),
         None => {
