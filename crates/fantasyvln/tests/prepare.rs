@@ -33,22 +33,21 @@ fn vqvae() -> PathBuf {
 }
 
 fn gen(dir: &Path, scenes: &str, tasks: &str, seed: &str) {
-    run(&[
-        "sim",
-        "gen",
-        "--out",
-        s(dir),
-        "--scenes",
-        scenes,
-        "--tasks-per-scene",
-        tasks,
-        "--seed",
-        seed,
-        "--size",
-        "64",
-        "--preset",
-        "small",
-    ]);
+    common::sim_gen(
+        dir,
+        &[
+            "--scenes",
+            scenes,
+            "--tasks-per-scene",
+            tasks,
+            "--seed",
+            seed,
+            "--size",
+            "64",
+            "--preset",
+            "small",
+        ],
+    );
 }
 
 #[test]

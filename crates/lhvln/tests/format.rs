@@ -364,7 +364,9 @@ fn not_a_dataset() {
 }
 
 fn trial_of(root: &Path) -> std::path::PathBuf {
-    root.join("task/batch_7/2").join(INSTR).join("success/trial_1")
+    root.join("task/batch_7/2")
+        .join(INSTR)
+        .join("success/trial_1")
 }
 
 #[test]
@@ -398,9 +400,16 @@ fn a_task_folder_name_that_is_not_utf8_is_an_error_naming_it() {
     let n_dir = tmp.path().join("task/batch_7/2");
     let bad = n_dir.join(std::ffi::OsStr::from_bytes(b"Go to the \xff table"));
     std::fs::create_dir_all(&bad).unwrap();
-    std::fs::copy(n_dir.join(INSTR).join("config.json"), bad.join("config.json")).unwrap();
+    std::fs::copy(
+        n_dir.join(INSTR).join("config.json"),
+        bad.join("config.json"),
+    )
+    .unwrap();
     let e = err_of(Dataset::open(tmp.path()).unwrap().lh_tasks(Split::All));
-    assert!(e.contains("not valid UTF-8") && e.contains("batch_7/2"), "{e}");
+    assert!(
+        e.contains("not valid UTF-8") && e.contains("batch_7/2"),
+        "{e}"
+    );
 }
 
 #[cfg(unix)]
@@ -418,5 +427,8 @@ fn a_symlinked_task_folder_is_read_like_a_real_one_and_a_dangling_link_is_named(
     assert_eq!(ds.trajectory(&tasks[0]).unwrap().len(), FOLDERS.len());
     std::os::unix::fs::symlink(tmp.path().join("nowhere"), n_dir.join("Go nowhere")).unwrap();
     let e = err_of(ds.lh_tasks(Split::All));
-    assert!(e.contains("Go nowhere") && e.contains("symbolic link"), "{e}");
+    assert!(
+        e.contains("Go nowhere") && e.contains("symbolic link"),
+        "{e}"
+    );
 }

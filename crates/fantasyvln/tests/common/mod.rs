@@ -32,3 +32,10 @@ pub fn run_err(args: &[&str]) -> String {
     );
     String::from_utf8_lossy(&out.stderr).to_string()
 }
+
+/// `fantasyvln sim gen --out dir extra...`, asserting success.
+pub fn sim_gen(dir: &std::path::Path, extra: &[&str]) -> Output {
+    let mut args = vec!["sim", "gen", "--out", dir.to_str().expect("a UTF-8 path")];
+    args.extend_from_slice(extra);
+    run(&args)
+}

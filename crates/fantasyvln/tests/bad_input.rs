@@ -1,0 +1,208 @@
+//! One check per class of bad input found by the reliability pass (issue 17): each gives a
+//! clean error (exit status 2, the message naming the file, field or flag and the value, no
+//! panic and no abort) or a correct result, and nothing written before is lost.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn shared() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures")
+}
+
+/// Runs a command that must fail cleanly: exit status 2 (an error, not a panic's 101 or an
+/// abort's signal) with a message; returns stderr.
+fn fails_cleanly(args: &[&str]) -> String {
+    let out = common::bin()
+        .args(args)
+        .output()
+        .expect("running fantasyvln");
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "fantasyvln {}: status {:?}\n{err}",
+        args.join(" "),
+        out.status
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    err
+}
+
+/// `eval --agent oracle` of every episode of `data` into `out`.
+fn oracle_eval<'a>(data: &'a str, out: &'a str) -> Vec<&'a str> {
+    vec![
+        "eval", "--data", data, "--split", "all", "--agent", "oracle", "--out", out,
+    ]
+}
+
+/// A one-scene embedded dataset with 16-px views.
+fn tiny_dataset(dir: &Path) {
+    common::sim_gen(
+        dir,
+        &[
+            "--scenes",
+            "1",
+            "--tasks-per-scene",
+            "1",
+            "--seed",
+            "3",
+            "--size",
+            "16",
+        ],
+    );
+}
+
+#[test]
+fn dividing_config_values_and_zero_scales_are_errors_not_panics() {
+    let tmp = tempfile::tempdir().unwrap();
+    let model = tmp.path().join("model");
+    std::fs::create_dir_all(&model).unwrap();
+    let src = shared().join("qwen25vl_tiny");
+    for f in std::fs::read_dir(&src).unwrap() {
+        let f = f.unwrap();
+        std::fs::copy(f.path(), model.join(f.file_name())).unwrap();
+    }
+    let cfg = model.join("config.json");
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let bad = text.replace("\"spatial_merge_size\": 2", "\"spatial_merge_size\": 0");
+    assert_ne!(bad, text, "the fixture config changed shape");
+    std::fs::write(&cfg, bad).unwrap();
+    let e = fails_cleanly(&["model", "check", "--model-dir", s(&model)]);
+    assert!(
+        e.contains("spatial_merge_size") && e.contains("config.json"),
+        "{e}"
+    );
+
+    let vqvae = Path::new(env!("CARGO_MANIFEST_DIR")).join("../var/tests/fixtures/tiny_b");
+    let e = fails_cleanly(&[
+        "var",
+        "encode",
+        "--patch-nums",
+        "0,1",
+        "--vqvae",
+        s(&vqvae.join("vqvae.pth")),
+        s(&vqvae.join("input.png")),
+    ]);
+    assert!(e.contains("scale side 0"), "{e}");
+}
+
+#[test]
+fn sizes_from_files_and_flags_are_bounded() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    tiny_dataset(&data);
+    let e = fails_cleanly(&[
+        "prepare",
+        "--data",
+        s(&data),
+        "--split",
+        "all",
+        "--out",
+        s(&tmp.path().join("samples")),
+        "--image-size",
+        "100000",
+        "--vqvae",
+        "/nonexistent.pth",
+    ]);
+    assert!(e.contains("--image-size = 100000"), "{e}");
+    let e = fails_cleanly(&[
+        "sim",
+        "gen",
+        "--out",
+        s(&tmp.path().join("d2")),
+        "--size",
+        "100000",
+    ]);
+    assert!(e.contains("--size = 100000"), "{e}");
+
+    let params = data.join("fantasyvln_sim.json");
+    let text = std::fs::read_to_string(&params).unwrap();
+    let huge = text.replace("\"size\": 16", "\"size\": 1000000000");
+    assert_ne!(huge, text);
+    std::fs::write(&params, huge).unwrap();
+    let e = fails_cleanly(&oracle_eval(s(&data), s(&tmp.path().join("r.jsonl"))));
+    assert!(
+        e.contains("fantasyvln_sim.json") && e.contains("1000000000"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_failing_eval_keeps_the_earlier_results_and_a_held_output_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    tiny_dataset(&data);
+    let out = tmp.path().join("r.jsonl");
+    common::run(&oracle_eval(s(&data), s(&out)));
+    let before = std::fs::read(&out).unwrap();
+    assert!(!before.is_empty());
+    for (dataset, extra) in [
+        (
+            s(&data),
+            [
+                "--agent",
+                "fantasyvln",
+                "--checkpoint",
+                "/no/such/checkpoint",
+            ],
+        ),
+        ("/no/such/dataset", ["--agent", "oracle", "--seed", "1"]),
+    ] {
+        let mut args = vec![
+            "eval",
+            "--data",
+            dataset,
+            "--split",
+            "all",
+            "--out",
+            s(&out),
+        ];
+        args.extend(extra);
+        fails_cleanly(&args);
+        assert_eq!(
+            std::fs::read(&out).unwrap(),
+            before,
+            "{args:?} changed {}",
+            out.display()
+        );
+    }
+    let _held = durable::OutputLock::file(&out, "eval").unwrap();
+    let e = fails_cleanly(&oracle_eval(s(&data), s(&out)));
+    assert!(
+        e.contains("in use") && e.contains(&std::process::id().to_string()),
+        "{e}"
+    );
+}
+
+#[test]
+fn impossible_records_and_non_finite_settings_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let r = tmp.path().join("r.jsonl");
+    let rec = r#"{"episode":"a","kind":"lh","robot":"spot","successes":[],"oracle_successes":[],"navigation_steps":[],"navigation_errors":[],"gt_step":[],"gt_path":[]}"#;
+    std::fs::write(&r, format!("{rec}\n")).unwrap();
+    let e = fails_cleanly(&["metrics", s(&r)]);
+    assert!(
+        e.contains("r.jsonl line 1") && e.contains("no subtasks"),
+        "{e}"
+    );
+    let neg = rec
+        .replace("\"successes\":[]", "\"successes\":[true]")
+        .replace("\"oracle_successes\":[]", "\"oracle_successes\":[true]")
+        .replace("\"gt_step\":[]", "\"gt_step\":[-3]");
+    std::fs::write(&r, format!("{neg}\n")).unwrap();
+    let e = fails_cleanly(&["metrics", s(&r)]);
+    assert!(e.contains("gt_step[0] = -3"), "{e}");
+
+    let cfg = tmp.path().join("train.toml");
+    std::fs::write(&cfg, "[data]\nsamples = \"s\"\n[train]\nlr = nan\n").unwrap();
+    let e = fails_cleanly(&["train", "--config", s(&cfg)]);
+    assert!(
+        e.contains("train.lr = NaN") && e.contains("train.toml"),
+        "{e}"
+    );
+}
