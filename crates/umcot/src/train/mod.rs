@@ -3,10 +3,13 @@
 
 pub mod algorithm;
 pub mod bench;
+pub mod bounds;
 pub mod checkpoint;
+pub mod guard;
 pub mod loss;
 pub mod optim;
 pub mod plots;
+pub mod rundir;
 pub mod trainer;
 
 pub use algorithm::{
