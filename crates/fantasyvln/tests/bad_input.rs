@@ -10,8 +10,9 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-fn shared() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures")
+/// The parity fixtures in the repository.
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures")
 }
 
 /// Runs a command that must fail cleanly: exit status 2 (an error, not a panic's 101 or an
@@ -62,7 +63,7 @@ fn dividing_config_values_and_zero_scales_are_errors_not_panics() {
     let tmp = tempfile::tempdir().unwrap();
     let model = tmp.path().join("model");
     std::fs::create_dir_all(&model).unwrap();
-    let src = shared().join("qwen25vl_tiny");
+    let src = fixtures().join("qwen25vl_tiny");
     for f in std::fs::read_dir(&src).unwrap() {
         let f = f.unwrap();
         std::fs::copy(f.path(), model.join(f.file_name())).unwrap();
