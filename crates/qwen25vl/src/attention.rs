@@ -64,30 +64,26 @@ impl AttnSpans {
     /// Block-diagonal causal attention over sequences of `lengths` packed back to back into one
     /// row of `sum(lengths)` positions (batch 1): a token sees its own sequence's earlier tokens.
     pub fn packed(lengths: &[usize]) -> Self {
-        let total: usize = lengths.iter().sum();
-        let mut spans = Vec::with_capacity(total);
-        let mut start = 0u32;
-        for &n in lengths {
-            spans.extend((0..n as u32).map(|t| [0, 0, start, start + t + 1]));
-            start += n as u32;
-        }
-        Self {
-            batch: 1,
-            rows: total,
-            keys: total,
-            spans: Arc::new(spans),
-        }
+        Self::blocks(lengths, true)
     }
 
     /// Non-causal attention inside consecutive windows of `lengths` (the vision tower's
     /// `cu_seqlens`), batch 1.
     pub fn windows(lengths: &[usize]) -> Self {
+        Self::blocks(lengths, false)
+    }
+
+    /// Consecutive blocks of `lengths` positions (batch 1), each attending within itself:
+    /// causally or to the whole block.
+    fn blocks(lengths: &[usize], causal: bool) -> Self {
         let total: usize = lengths.iter().sum();
         let mut spans = Vec::with_capacity(total);
         let mut start = 0u32;
         for &n in lengths {
             let end = start + n as u32;
-            spans.extend((0..n).map(|_| [0, 0, start, end]));
+            spans.extend(
+                (0..n as u32).map(|t| [0, 0, start, if causal { start + t + 1 } else { end }]),
+            );
             start = end;
         }
         Self {
