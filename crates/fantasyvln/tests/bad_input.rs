@@ -119,6 +119,15 @@ fn sizes_from_files_and_flags_are_bounded() {
         "100000",
     ]);
     assert!(e.contains("--size = 100000"), "{e}");
+    let e = fails_cleanly(&[
+        "sim",
+        "gen",
+        "--out",
+        s(&tmp.path().join("d3")),
+        "--scenes",
+        "1000000000000",
+    ]);
+    assert!(e.contains("--scenes = 1000000000000"), "{e}");
 
     let params = data.join("fantasyvln_sim.json");
     let text = std::fs::read_to_string(&params).unwrap();

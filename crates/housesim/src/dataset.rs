@@ -187,6 +187,11 @@ fn view_meta(world: &World, v: &Visibility, size: u32) -> ViewMeta {
     ViewMeta { rooms, objects }
 }
 
+/// Most scenes one dataset may hold.
+pub const MAX_SCENES: usize = 10_000;
+/// Most tasks generated per scene.
+pub const MAX_TASKS_PER_SCENE: usize = 1_000;
+
 /// Options of a generation run.
 #[derive(Debug, Clone)]
 pub struct GenOptions {
@@ -242,7 +247,16 @@ pub fn generate(
     progress: &(dyn Fn(usize) + Sync),
 ) -> anyhow::Result<GenSummary> {
     let t0 = Instant::now();
-    anyhow::ensure!(opts.scenes > 0, "--scenes must be at least 1");
+    anyhow::ensure!(
+        (1..=MAX_SCENES).contains(&opts.scenes),
+        "--scenes = {} is out of range (1..={MAX_SCENES})",
+        opts.scenes
+    );
+    anyhow::ensure!(
+        opts.tasks_per_scene <= MAX_TASKS_PER_SCENE,
+        "--tasks-per-scene = {} is out of range (0..={MAX_TASKS_PER_SCENE})",
+        opts.tasks_per_scene
+    );
     crate::scene::check_view_size(opts.size, "--size")?;
     let params = SimParams::new(
         opts.preset,

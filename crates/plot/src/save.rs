@@ -18,6 +18,15 @@ use crate::chart::{render, Chart};
 pub fn save_png(chart: &Chart, width: u32, height: u32, path: &Path) -> Result<()> {
     let img =
         render(chart, width, height).with_context(|| format!("rendering {}", path.display()))?;
+    // A chart goes into an existing folder: a missing one is an error, not created.
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        anyhow::ensure!(
+            dir.is_dir(),
+            "writing PNG {}: folder {} does not exist",
+            path.display(),
+            dir.display()
+        );
+    }
     durable::write_atomic_with(path, |tmp| write_png(tmp, &img))
         .with_context(|| format!("writing PNG {}", path.display()))
 }

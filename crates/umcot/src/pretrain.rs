@@ -121,6 +121,17 @@ impl PretrainConfig {
             self.model.lora_vision,
             "pretraining trains the vision tower: set model.lora_vision"
         );
+        for (field, value) in [
+            ("houses", self.houses),
+            ("heldout_houses", self.heldout_houses),
+            ("poses_per_house", self.poses_per_house),
+        ] {
+            ensure!(
+                value <= housesim::dataset::MAX_SCENES,
+                "{field} = {value} is out of range (at most {})",
+                housesim::dataset::MAX_SCENES
+            );
+        }
         ensure!(self.houses > 0, "houses must be > 0");
         ensure!(self.poses_per_house > 0, "poses_per_house must be > 0");
         ensure!(self.steps > 0, "steps must be > 0");
