@@ -19,7 +19,9 @@
 
 /// Whether `FANTASYVLN_ATTENTION=composed` asks for the composed attention (A/B runs only).
 pub fn composed_attention_forced() -> bool {
-    std::env::var("FANTASYVLN_ATTENTION").is_ok_and(|v| v == "composed")
+    // Read once: every training forward asks.
+    static FORCED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *FORCED.get_or_init(|| std::env::var("FANTASYVLN_ATTENTION").is_ok_and(|v| v == "composed"))
 }
 
 /// Applies the settings above. Idempotent; must run before candle starts its thread pools.

@@ -472,22 +472,10 @@ impl AgentEval {
 
 /// Iterations of a run's `metrics.jsonl` that trained a CoT branch.
 pub fn cot_updates(metrics: &Path) -> anyhow::Result<usize> {
-    let text = std::fs::read_to_string(metrics)
-        .with_context(|| format!("reading {}", metrics.display()))?;
-    let mut n = 0;
-    for (i, line) in text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-    {
-        let v: serde_json::Value = serde_json::from_str(line)
-            .with_context(|| format!("{} line {}", metrics.display(), i + 1))?;
-        let cot = v["modes"]
-            .as_object()
-            .is_some_and(|m| m.keys().any(|k| k != "non_cot"));
-        n += usize::from(cot);
-    }
-    Ok(n)
+    Ok(umcot::train::plots::read_metrics(metrics)?
+        .iter()
+        .filter(|r| r.modes.keys().any(|k| k != "non_cot"))
+        .count())
 }
 
 /// Evaluates one agent on `episodes` (`fantasyvln` is `policy`); returns the `result` bucket,
