@@ -11,6 +11,7 @@
 //! Other devices and dtypes use [`attention_composed`]: the same spans turned into an additive
 //! mask over candle ops that have a backward (the CUDA build's path until a kernel exists).
 
+use crate::kernels::{exp_in_place, f32_slice, matmul};
 use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -138,6 +139,42 @@ pub fn attention(
     spans: &AttnSpans,
     scale: f64,
 ) -> Result<Tensor> {
+    let d = q.dim(3)?;
+    match fused_rows(q, k, v, spans, scale)? {
+        // The op's last column carries each row's log-sum-exp for the backward.
+        Some(out) => out.narrow(3, 0, d),
+        None => attention_composed(q, k, v, spans, scale),
+    }
+}
+
+/// [`attention`] with the heads merged back into rows: `(B, L, H * D)`, the input of the
+/// output projection (one fused node for the merge on CPU f32).
+pub fn attention_merged(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    spans: &AttnSpans,
+    scale: f64,
+) -> Result<Tensor> {
+    let (b, h, l, d) = q.dims4()?;
+    match fused_rows(q, k, v, spans, scale)? {
+        Some(out) if crate::fused::enabled(&out) => crate::fused::merge_heads(&out, d),
+        Some(out) => out.narrow(3, 0, d)?.transpose(1, 2)?.reshape((b, l, h * d)),
+        None => attention_composed(q, k, v, spans, scale)?
+            .transpose(1, 2)?
+            .reshape((b, l, h * d)),
+    }
+}
+
+/// The fused op's output rows `(B, H, L, D + 1)` (output, log-sum-exp), or `None` where the
+/// tensors are not CPU f32 (after checking that the shapes fit).
+fn fused_rows(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    spans: &AttnSpans,
+    scale: f64,
+) -> Result<Option<Tensor>> {
     let (b, h, l, d) = q.dims4()?;
     let (kb, hkv, lk, kd) = k.dims4()?;
     if kb != b || kd != d || v.dims() != k.dims() || h % hkv != 0 {
@@ -161,17 +198,17 @@ pub fn attention(
         && k.dtype() == DType::F32
         && v.dtype() == DType::F32;
     if !fused {
-        return attention_composed(q, k, v, spans, scale);
+        return Ok(None);
     }
     let op = FusedAttention {
         spans: spans.clone(),
         scale: scale as f32,
     };
-    let out = q
-        .contiguous()?
-        .apply_op3(&k.contiguous()?, &v.contiguous()?, op)?;
-    // The op's last column carries each row's log-sum-exp for the backward.
-    out.narrow(3, 0, d)
+    Ok(Some(q.contiguous()?.apply_op3(
+        &k.contiguous()?,
+        &v.contiguous()?,
+        op,
+    )?))
 }
 
 /// [`attention`] composed of candle ops (the fallback for non-CPU or non-f32 tensors, and the
@@ -203,73 +240,6 @@ pub fn attention_composed(
 struct FusedAttention {
     spans: AttnSpans,
     scale: f32,
-}
-
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        candle_core::bail!("fused attention: {what} is not f32");
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("fused attention: {what} is not contiguous"),
-    }
-}
-
-/// `dst (m x n) [+]= lhs (m x k) · rhs (k x n)` on row-major-or-transposed views: element
-/// `(i, j)` of a matrix `x` with strides `(rs, cs)` is `x[i * rs + j * cs]`. Single-threaded
-/// (the callers parallelise over tiles).
-#[allow(clippy::too_many_arguments)]
-fn matmul(
-    (m, n, k): (usize, usize, usize),
-    dst: &mut [f32],
-    dst_rs: usize,
-    accumulate: bool,
-    lhs: &[f32],
-    (lhs_rs, lhs_cs): (usize, usize),
-    rhs: &[f32],
-    (rhs_rs, rhs_cs): (usize, usize),
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    let last = |rs: usize, cs: usize, r: usize, c: usize| (r - 1) * rs + (c - 1) * cs;
-    if k == 0 {
-        if !accumulate {
-            for i in 0..m {
-                dst[i * dst_rs..i * dst_rs + n].fill(0.0);
-            }
-        }
-        return;
-    }
-    // The views must lie inside their slices: this keeps the unchecked kernel below sound.
-    assert!(last(dst_rs, 1, m, n) < dst.len());
-    assert!(last(lhs_rs, lhs_cs, m, k) < lhs.len());
-    assert!(last(rhs_rs, rhs_cs, k, n) < rhs.len());
-    // SAFETY: every index the kernel touches is inside the slices (checked above), and `dst`
-    // is borrowed mutably and does not alias the inputs.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            dst_rs as isize,
-            accumulate,
-            lhs.as_ptr(),
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            rhs_cs as isize,
-            rhs_rs as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        )
-    }
 }
 
 /// Query rows per tile: the tile's scores (`TILE x keys`) stay in cache.
@@ -305,7 +275,8 @@ fn tile_keys(spans: &AttnSpans, b: usize, t0: usize, t1: usize) -> std::ops::Ran
 
 /// Scores of a tile, masked and turned into probabilities in place: `s` holds
 /// `(t1 - t0) x keys.len()` scaled scores on entry. With `lse` given (the backward) the
-/// forward's log-sum-exp is used; otherwise it is computed and written to `lse_out`.
+/// forward's log-sum-exp is used; otherwise it is computed and written to `lse_out`. The
+/// exponentials run vectorised over each row's visible keys only.
 fn tile_probs(
     s: &mut [f32],
     spans: &AttnSpans,
@@ -318,29 +289,65 @@ fn tile_probs(
     let nk = keys.len();
     for (i, row) in s.chunks_mut(nk).enumerate() {
         let t = t0 + i;
-        let [r0, r1] = spans.ranges(b, t);
-        let allowed = |j: usize| r0.contains(&j) || r1.contains(&j);
-        for (jj, x) in row.iter_mut().enumerate() {
-            if !allowed(keys.start + jj) {
-                *x = f32::NEG_INFINITY;
-            }
+        // The row's visible keys as up to two disjoint, ordered ranges relative to the tile.
+        let mut vis: Vec<std::ops::Range<usize>> = spans
+            .ranges(b, t)
+            .into_iter()
+            .map(|r| {
+                r.start.max(keys.start).min(keys.end) - keys.start
+                    ..r.end.max(keys.start).min(keys.end) - keys.start
+            })
+            .filter(|r| !r.is_empty())
+            .collect();
+        vis.sort_by_key(|r| r.start);
+        if vis.len() == 2 && vis[1].start <= vis[0].end {
+            let end = vis[0].end.max(vis[1].end);
+            vis[0].end = end;
+            vis.pop();
         }
+        // Everything outside the visible ranges has probability 0.
+        let mut from = 0;
+        for r in &vis {
+            row[from..r.start].fill(0.0);
+            from = r.end;
+        }
+        row[from..].fill(0.0);
         let lse = match lse_in {
             Some(f) => f(t),
+            None if vis.is_empty() => f32::NEG_INFINITY,
             None => {
-                let m = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let m = vis
+                    .iter()
+                    .flat_map(|r| row[r.clone()].iter().copied())
+                    .fold(f32::NEG_INFINITY, f32::max);
                 if m == f32::NEG_INFINITY {
                     f32::NEG_INFINITY
                 } else {
-                    let sum: f32 = row.iter().map(|&x| (x - m).exp()).sum();
-                    m + sum.ln()
+                    m + vis
+                        .iter()
+                        .map(|r| {
+                            let part = &mut row[r.clone()];
+                            part.iter_mut().for_each(|x| *x -= m);
+                            exp_in_place(part);
+                            part.iter().sum::<f32>()
+                        })
+                        .sum::<f32>()
+                        .ln()
                 }
             }
         };
         if lse == f32::NEG_INFINITY {
             row.fill(0.0);
+        } else if lse_in.is_some() {
+            for r in &vis {
+                let part = &mut row[r.clone()];
+                part.iter_mut().for_each(|x| *x -= lse);
+                exp_in_place(part);
+            }
         } else {
-            row.iter_mut().for_each(|x| *x = (*x - lse).exp());
+            // The row holds exp(x - m) already: divide by their sum.
+            let inv = 1.0 / row.iter().sum::<f32>();
+            row.iter_mut().for_each(|x| *x *= inv);
         }
         lse_out(t, lse);
     }
@@ -360,9 +367,9 @@ impl CustomOp3 for FusedAttention {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let q = f32_slice(s1, l1, "q")?;
-        let k = f32_slice(s2, l2, "k")?;
-        let v = f32_slice(s3, l3, "v")?;
+        let q = f32_slice(s1, l1, "fused attention q")?;
+        let k = f32_slice(s2, l2, "fused attention k")?;
+        let v = f32_slice(s3, l3, "fused attention v")?;
         let [b, h, l, d] = <[usize; 4]>::try_from(l1.dims())
             .map_err(|_| candle_core::Error::Msg("fused attention: q must have rank 4".into()))?;
         let dims = Dims {
@@ -408,13 +415,34 @@ impl CustomOp3 for FusedAttention {
                 let vt = &v[kvo + keys.start * d..kvo + keys.end * d];
                 // S = Q K^T (K^T: element (c, j) = kt[j * d + c]).
                 let mut sc = vec![0f32; rows * nk];
-                matmul((rows, nk, d), &mut sc, nk, false, qt, (d, 1), kt, (1, d));
-                sc.iter_mut().for_each(|x| *x *= self.scale);
+                matmul(
+                    (rows, nk, d),
+                    &mut sc,
+                    nk,
+                    false,
+                    qt,
+                    (d, 1),
+                    kt,
+                    (1, d),
+                    self.scale,
+                    false,
+                );
                 tile_probs(&mut sc, &self.spans, bi, t0, &keys, None, &mut |t, lse| {
                     o[(t - t0) * w + d] = lse;
                 });
                 // O = P V, written into the first d columns of each output row.
-                matmul((rows, d, nk), o, w, false, &sc, (nk, 1), vt, (d, 1));
+                matmul(
+                    (rows, d, nk),
+                    o,
+                    w,
+                    false,
+                    &sc,
+                    (nk, 1),
+                    vt,
+                    (d, 1),
+                    1.0,
+                    false,
+                );
             });
         Ok((CpuStorage::F32(out), Shape::from((b, h, l, w))))
     }
@@ -522,8 +550,18 @@ impl FusedAttention {
                     }
                     // P from the recomputed scores and the saved log-sum-exp.
                     let mut p = vec![0f32; rows * nk];
-                    matmul((rows, nk, d), &mut p, nk, false, qt, (d, 1), kt, (1, d));
-                    p.iter_mut().for_each(|x| *x *= self.scale);
+                    matmul(
+                        (rows, nk, d),
+                        &mut p,
+                        nk,
+                        false,
+                        qt,
+                        (d, 1),
+                        kt,
+                        (1, d),
+                        self.scale,
+                        false,
+                    );
                     let lse = |t: usize| res[(bh * l + t) * w + d];
                     tile_probs(
                         &mut p,
@@ -544,10 +582,23 @@ impl FusedAttention {
                         (1, nk),
                         &go,
                         (d, 1),
+                        1.0,
+                        false,
                     );
                     // dP = dO V^T, then dS = P * (dP - D) * scale, in place.
                     let mut ds = vec![0f32; rows * nk];
-                    matmul((rows, nk, d), &mut ds, nk, false, &go, (d, 1), vt, (1, d));
+                    matmul(
+                        (rows, nk, d),
+                        &mut ds,
+                        nk,
+                        false,
+                        &go,
+                        (d, 1),
+                        vt,
+                        (1, d),
+                        1.0,
+                        false,
+                    );
                     for i in 0..rows {
                         let (dsr, pr) = (&mut ds[i * nk..(i + 1) * nk], &p[i * nk..(i + 1) * nk]);
                         for (x, &pp) in dsr.iter_mut().zip(pr) {
@@ -556,7 +607,18 @@ impl FusedAttention {
                     }
                     // dQ = dS K; dK += dS^T Q.
                     let mut dqt = vec![0f32; rows * d];
-                    matmul((rows, d, nk), &mut dqt, d, false, &ds, (nk, 1), kt, (d, 1));
+                    matmul(
+                        (rows, d, nk),
+                        &mut dqt,
+                        d,
+                        false,
+                        &ds,
+                        (nk, 1),
+                        kt,
+                        (d, 1),
+                        1.0,
+                        false,
+                    );
                     matmul(
                         (nk, d, rows),
                         &mut dk[keys.start * d..keys.end * d],
@@ -566,6 +628,8 @@ impl FusedAttention {
                         (1, nk),
                         qt,
                         (d, 1),
+                        1.0,
+                        false,
                     );
                     dq_tiles.push((r0, dqt));
                 }

@@ -138,6 +138,19 @@ impl LoraAdapter {
         self.b.as_tensor().matmul(self.a.as_tensor())? * self.scale
     }
 
+    /// The adapter's output `scale * drop(x) A^T B^T` (dropout in training mode only).
+    fn delta(&self, x: &Tensor) -> Result<Tensor> {
+        let a = self.factor(&self.a, x.dtype())?;
+        let b = self.factor(&self.b, x.dtype())?;
+        let xin = if self.training && self.dropout > 0.0 {
+            candle_nn::ops::dropout(x, self.dropout as f32)?
+        } else {
+            x.clone()
+        };
+        let low = xin.broadcast_matmul(&a.t()?)?;
+        low.broadcast_matmul(&b.t()?)? * self.scale
+    }
+
     fn factor(&self, v: &Var, dtype: DType) -> Result<Tensor> {
         let t = if self.frozen {
             v.as_tensor().detach()
@@ -187,19 +200,35 @@ impl LoraLinear {
             None => y,
         };
         match &self.adapter {
-            Some(ad) if !ad.merged => {
-                let a = ad.factor(&ad.a, x.dtype())?;
-                let b = ad.factor(&ad.b, x.dtype())?;
-                let xin = if ad.training && ad.dropout > 0.0 {
-                    candle_nn::ops::dropout(x, ad.dropout as f32)?
-                } else {
-                    x.clone()
-                };
-                let low = xin.broadcast_matmul(&a.t()?)?;
-                let up = low.broadcast_matmul(&b.t()?)?;
-                y + (up * ad.scale)?
-            }
+            Some(ad) if !ad.merged => y + ad.delta(x)?,
             _ => Ok(y),
+        }
+    }
+
+    /// [`LoraLinear::forward`] on `x` `[..., in]` as fused CPU f32 nodes
+    /// ([`crate::fused`]): the base product never gets a weight gradient, and a trainable
+    /// adapter without dropout is part of the same node. A base weight that carries a graph
+    /// (merged from trainable factors) takes the composed path, which keeps its gradient.
+    pub fn forward_fused(&self, x: &Tensor) -> Result<Tensor> {
+        if self.weight.track_op() || self.bias.as_ref().is_some_and(|b| b.track_op()) {
+            return self.forward(x);
+        }
+        let bias = self.bias.as_ref();
+        match &self.adapter {
+            Some(ad) if !(ad.merged || ad.frozen || (ad.training && ad.dropout > 0.0)) => {
+                crate::fused::lora_linear(
+                    x,
+                    &self.weight,
+                    bias,
+                    ad.a.as_tensor(),
+                    ad.b.as_tensor(),
+                    ad.scale,
+                )
+            }
+            Some(ad) if !ad.merged => {
+                crate::fused::frozen_linear(x, &self.weight, bias)? + ad.delta(x)?
+            }
+            _ => crate::fused::frozen_linear(x, &self.weight, bias),
         }
     }
 

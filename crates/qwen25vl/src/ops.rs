@@ -34,6 +34,9 @@ pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64, mode: ForwardMode) -> Res
         ForwardMode::Inference if x.dtype() == DType::F32 && x.is_contiguous() => {
             candle_nn::ops::rms_norm(x, weight, eps as f32)
         }
+        ForwardMode::Differentiable if crate::fused::enabled(x) => {
+            crate::fused::rms_norm(x, weight, eps)
+        }
         _ => {
             let dt = x.dtype();
             let x32 = x.to_dtype(upcast(dt))?;
@@ -177,13 +180,30 @@ pub fn apply_rotary(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
 /// Applies a linear layer to `x` of shape `[..., in]` by flattening the leading dimensions into
 /// one matrix (one gemm instead of a batched broadcast).
 pub fn linear(lin: &LoraLinear, x: &Tensor) -> Result<Tensor> {
+    flat_rows(x, |x2| lin.forward(x2))
+}
+
+/// [`linear`] in `mode`: a differentiable forward on CPU f32 runs the fused node
+/// ([`LoraLinear::forward_fused`]). Not for layers whose weight is trainable (`lm_head` with
+/// the FantasyVLN rows): the fused node gives the weight no gradient unless it carries a graph.
+pub fn linear_in(lin: &LoraLinear, x: &Tensor, mode: ForwardMode) -> Result<Tensor> {
+    if mode == ForwardMode::Differentiable && crate::fused::enabled(x) {
+        // The fused node takes any leading dimensions: no reshape nodes around it.
+        lin.forward_fused(x)
+    } else {
+        linear(lin, x)
+    }
+}
+
+/// `f` on `x` with its leading dimensions flattened into rows, reshaped back after.
+fn flat_rows(x: &Tensor, f: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Tensor> {
     let dims = x.dims().to_vec();
     if dims.len() <= 2 {
-        return lin.forward(x);
+        return f(x);
     }
     let inner = *dims.last().unwrap();
     let rows: usize = dims[..dims.len() - 1].iter().product();
-    let y = lin.forward(&x.reshape((rows, inner))?)?;
+    let y = f(&x.reshape((rows, inner))?)?;
     let out = y.dim(1)?;
     let mut new_dims = dims[..dims.len() - 1].to_vec();
     new_dims.push(out);

@@ -337,9 +337,14 @@ impl DecoderLayer {
 
     fn mlp_residual(&self, x: &Tensor, eps: f64, mode: ForwardMode) -> Result<Tensor> {
         let n = ops::rms_norm(x, &self.post_attention_layernorm, eps, mode)?;
-        let g = ops::linear(&self.mlp.gate_proj, &n)?.silu()?;
-        let u = ops::linear(&self.mlp.up_proj, &n)?;
-        let m = ops::linear(&self.mlp.down_proj, &(g * u)?)?;
+        let g = ops::linear_in(&self.mlp.gate_proj, &n, mode)?;
+        let u = ops::linear_in(&self.mlp.up_proj, &n, mode)?;
+        let gu = if mode == ForwardMode::Differentiable && crate::fused::enabled(&g) {
+            crate::fused::swiglu(&g, &u)?
+        } else {
+            (g.silu()? * u)?
+        };
+        let m = ops::linear_in(&self.mlp.down_proj, &gu, mode)?;
         Ok((x + m)?)
     }
 
@@ -374,6 +379,17 @@ impl Attention {
     ) -> Result<(Tensor, Tensor, Tensor)> {
         let (b, l, _) = x.dims3()?;
         let (nh, nkv, hd) = (self.num_heads, self.num_kv_heads, self.head_dim);
+        if mode == ForwardMode::Differentiable && crate::fused::enabled(x) {
+            // One node each: the projection, then rotation and transpose to (b, heads, l, hd).
+            let q = ops::linear_in(&self.q_proj, x, mode)?;
+            let k = ops::linear_in(&self.k_proj, x, mode)?;
+            let v = ops::linear_in(&self.v_proj, x, mode)?;
+            return Ok((
+                crate::fused::rope_heads(&q, nh, &rope.cos, &rope.sin)?,
+                crate::fused::rope_heads(&k, nkv, &rope.cos, &rope.sin)?,
+                crate::fused::split_heads(&v, nkv)?,
+            ));
+        }
         let q = ops::linear(&self.q_proj, x)?
             .reshape((b, l, nh, hd))?
             .transpose(1, 2)?
@@ -410,14 +426,10 @@ impl Attention {
         spans: &AttnSpans,
         mode: ForwardMode,
     ) -> Result<Tensor> {
-        let (b, l, _) = x.dims3()?;
         let (q, k, v) = self.project(x, rope, mode)?;
         let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let o = attention::attention(&q, &k, &v, spans, scale)?;
-        let o = o
-            .transpose(1, 2)?
-            .reshape((b, l, self.num_heads * self.head_dim))?;
-        Ok(ops::linear(&self.o_proj, &o)?)
+        let o = attention::attention_merged(&q, &k, &v, spans, scale)?;
+        Ok(ops::linear_in(&self.o_proj, &o, mode)?)
     }
 
     /// Causal attention of `q` `(b, nh, l, hd)` over `k`, `v` `(b, nkv, past + l, hd)` in query
@@ -511,6 +523,6 @@ impl Attention {
             .reshape((b, nh, l, hd))?
             .transpose(1, 2)?
             .reshape((b, l, nh * hd))?;
-        Ok(ops::linear(&self.o_proj, &o)?)
+        Ok(ops::linear_in(&self.o_proj, &o, mode)?)
     }
 }

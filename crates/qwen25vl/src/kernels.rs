@@ -1,0 +1,255 @@
+//! CPU f32 building blocks of the fused ops ([`crate::attention`], [`crate::fused`]): a strided
+//! matrix product over slices, a vectorised `exp`, and access to a tensor's f32 storage without
+//! a copy.
+
+use candle_core::{CpuStorage, Layout, Result, Storage, Tensor};
+
+/// `dst (m x n) = [dst +] beta * lhs (m x k) · rhs (k x n)` on row-major-or-transposed views:
+/// element `(i, j)` of a matrix `x` with strides `(rs, cs)` is `x[i * rs + j * cs]`. `parallel`
+/// lets gemm use rayon's threads (for the large products of a layer; tile-level callers that
+/// parallelise themselves pass `false`).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: &[f32],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[f32],
+    (rhs_rs, rhs_cs): (usize, usize),
+    beta: f32,
+    parallel: bool,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let last = |rs: usize, cs: usize, r: usize, c: usize| (r - 1) * rs + (c - 1) * cs;
+    if k == 0 {
+        if !accumulate {
+            for i in 0..m {
+                dst[i * dst_rs..i * dst_rs + n].fill(0.0);
+            }
+        }
+        return;
+    }
+    // The views must lie inside their slices: this keeps the unchecked kernel below sound.
+    assert!(last(dst_rs, 1, m, n) < dst.len());
+    assert!(last(lhs_rs, lhs_cs, m, k) < lhs.len());
+    assert!(last(rhs_rs, rhs_cs, k, n) < rhs.len());
+    let threads = rayon::current_num_threads();
+    // Below about 2^18 multiply-adds a product is done before the threads would have started.
+    let parallelism = if parallel && threads > 1 && m * n * k >= 1 << 18 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: every index the kernel touches is inside the slices (checked above), and `dst`
+    // is borrowed mutably and does not alias the inputs.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            1.0,
+            beta,
+            false,
+            false,
+            false,
+            parallelism,
+        )
+    }
+}
+
+/// The contiguous f32 slice of a CPU storage seen through `layout`, or an error naming `what`.
+pub(crate) fn f32_slice<'a>(s: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        candle_core::bail!(
+            "{what}: expected f32, got {:?}",
+            candle_core::backend::BackendStorage::dtype(s)
+        );
+    };
+    match layout.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("{what}: expected a contiguous tensor"),
+    }
+}
+
+/// Runs `f` on the f32 elements of a CPU tensor (made contiguous first if it is not), without
+/// copying a contiguous one.
+pub(crate) fn with_f32<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    let t = t.contiguous()?;
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(cpu) = &*storage else {
+        candle_core::bail!("{what}: expected a CPU tensor");
+    };
+    Ok(f(f32_slice(cpu, layout, what)?))
+}
+
+/// Runs `f` on the f32 elements of several CPU tensors at once (see [`with_f32`]).
+pub(crate) fn with_f32s<const N: usize, R>(
+    ts: [&Tensor; N],
+    what: &str,
+    f: impl FnOnce([&[f32]; N]) -> R,
+) -> Result<R> {
+    let cont = ts
+        .iter()
+        .map(|t| t.contiguous())
+        .collect::<Result<Vec<_>>>()?;
+    let guards: Vec<_> = cont.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices: [&[f32]; N] = [&[]; N];
+    for (slot, (storage, layout)) in slices.iter_mut().zip(&guards) {
+        let Storage::Cpu(cpu) = &**storage else {
+            candle_core::bail!("{what}: expected CPU tensors");
+        };
+        *slot = f32_slice(cpu, layout, what)?;
+    }
+    Ok(f(slices))
+}
+
+/// Below this, `exp` returns 0 (`e^x` underflows f32).
+const EXP_LO: f32 = -87.336_55;
+/// Above this, `exp` returns infinity.
+const EXP_HI: f32 = 88.722_83;
+
+/// `e^x` by range reduction to `[-ln2/2, ln2/2]` and Cephes' degree-6 polynomial (about 1 ulp,
+/// as libm's `expf`), written without branches so that loops over slices vectorise. NaN stays
+/// NaN, `-inf` gives 0.
+#[inline(always)]
+fn exp_one(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // 1.5 * 2^23: adding and subtracting it rounds to the nearest integer.
+    const ROUND: f32 = 12_582_912.0;
+    let xc = x.clamp(EXP_LO, EXP_HI);
+    let t = xc * LOG2E + ROUND;
+    let n = t - ROUND;
+    // The integer n read from t's low mantissa bits (`as i32` would not vectorise).
+    let ni = (t.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
+    let r = xc - n * LN2_HI - n * LN2_LO;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 0.166_666_65)
+        * r
+        + 0.5;
+    let p = p * (r * r) + r + 1.0;
+    // 2^n in two halves, so that n = 128 (x near EXP_HI) overflows to infinity correctly.
+    let h = ni >> 1;
+    let s1 = f32::from_bits(((h + 127) as u32) << 23);
+    let s2 = f32::from_bits((((ni - h) + 127) as u32) << 23);
+    let y = p * s1 * s2;
+    let y = if x < EXP_LO { 0.0 } else { y };
+    let y = if x > EXP_HI { f32::INFINITY } else { y };
+    if x.is_nan() {
+        x
+    } else {
+        y
+    }
+}
+
+#[inline(always)]
+fn exp_slice_body(xs: &mut [f32]) {
+    for x in xs.iter_mut() {
+        *x = exp_one(*x);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_slice_avx2(xs: &mut [f32]) {
+    exp_slice_body(xs)
+}
+
+/// `x <- e^x` for every element, vectorised (AVX2 where the CPU has it). The same bits on
+/// every x86-64 CPU: the polynomial has no fused multiply-adds.
+pub fn exp_in_place(xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has the features the function is compiled for.
+        unsafe { exp_slice_avx2(xs) };
+        return;
+    }
+    exp_slice_body(xs)
+}
+
+/// `e^x` of one value, the same function as [`exp_in_place`].
+pub fn exp(x: f32) -> f32 {
+    exp_one(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Against f64's exp over the whole useful range: relative error within 2 ulp; the edges
+    /// (underflow, overflow, -inf, NaN) as libm.
+    #[test]
+    fn exp_is_accurate_and_handles_the_edges() {
+        let mut worst = 0f64;
+        let mut xs: Vec<f32> = (0..200_001)
+            .map(|i| -87.0 + 175.0 * i as f32 / 200_000.0)
+            .collect();
+        let want: Vec<f64> = xs.iter().map(|&x| (x as f64).exp()).collect();
+        exp_in_place(&mut xs);
+        for (&got, &w) in xs.iter().zip(&want) {
+            if w < f32::MAX as f64 {
+                worst = worst.max(((got as f64) - w).abs() / w);
+            }
+        }
+        assert!(worst < 2.5e-7, "worst relative error {worst}");
+        let mut edge = [f32::NEG_INFINITY, -100.0, 0.0, 100.0, f32::NAN, 88.0];
+        exp_in_place(&mut edge);
+        assert_eq!(edge[0], 0.0);
+        assert_eq!(edge[1], 0.0);
+        assert_eq!(edge[2], 1.0);
+        assert_eq!(edge[3], f32::INFINITY);
+        assert!(edge[4].is_nan());
+        assert!((edge[5] as f64 / 88f64.exp() - 1.0).abs() < 1e-6);
+        // The scalar and the slice forms agree bit for bit.
+        assert_eq!(exp(-3.25).to_bits(), {
+            let mut v = [-3.25f32];
+            exp_in_place(&mut v);
+            v[0].to_bits()
+        });
+    }
+
+    /// The strided product against a naive triple loop, with transposed operands, `beta` and
+    /// accumulation.
+    #[test]
+    fn matmul_matches_a_naive_product() {
+        let (m, n, k) = (5, 7, 3);
+        let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.71).cos()).collect();
+        // lhs row-major (k, 1); rhs given transposed: element (c, j) at b[j * k + c].
+        let mut dst = vec![1f32; m * n];
+        matmul(
+            (m, n, k),
+            &mut dst,
+            n,
+            true,
+            &a,
+            (k, 1),
+            &b,
+            (1, k),
+            0.5,
+            true,
+        );
+        for i in 0..m {
+            for j in 0..n {
+                let want: f32 =
+                    1.0 + 0.5 * (0..k).map(|c| a[i * k + c] * b[j * k + c]).sum::<f32>();
+                assert!((dst[i * n + j] - want).abs() < 1e-5);
+            }
+        }
+    }
+}
