@@ -50,6 +50,9 @@ enum Command {
         #[command(subcommand)]
         cmd: cmd::model::Cmd,
     },
+    /// Serve the trained policy: openpi's WebSocket protocol, POST /act, GET /healthz;
+    /// `serve bench` measures it under concurrent sessions.
+    Serve(cmd::serve::Args),
     /// The trained policy: per-call latency per mode and history length, frame cache on/off.
     Policy {
         #[command(subcommand)]
@@ -73,6 +76,7 @@ fn main() {
         Command::Eval(args) => cmd::eval::run(args),
         Command::Ablation(args) => cmd::ablation::run(args),
         Command::Policy { cmd } => cmd::policy::run(cmd),
+        Command::Serve(args) => cmd::serve::run(args),
         Command::Metrics(args) => cmd::metrics::run(args),
         Command::Var { cmd } => cmd::var::run(cmd),
         Command::Model { cmd } => cmd::model::run(cmd),

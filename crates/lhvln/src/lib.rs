@@ -8,6 +8,7 @@ pub mod eval;
 pub mod format;
 pub mod interval;
 pub mod metrics;
+pub mod remote;
 pub mod results;
 
 pub use env::{Action, Agent, Env, Observation, Pose, Privileged, Views};

@@ -73,12 +73,14 @@ impl PolicyOptions {
     }
 }
 
-/// The trained policy.
-pub struct PolicyAgent {
-    nav: NavModel,
-    opts: PolicyOptions,
+/// What the policy keeps about one episode (one served session): the instruction, the history
+/// front views of the current subtask, the actions already decided, counters for the record.
+/// [`PolicyAgent`] keeps one for `eval`; a server keeps one per client session and steps it with
+/// [`PolicyAgent::step_session`], so served and evaluated decisions are the same code.
+#[derive(Debug, Clone, Default)]
+pub struct PolicySession {
     instruction: String,
-    /// Hash of the current episode's id (part of the sampling seed).
+    /// Hash of the episode's (session's) id (part of the sampling seed).
     episode_hash: u64,
     history: VecDeque<RgbImage>,
     last: Option<Arc<lhvln::Views>>,
@@ -94,6 +96,104 @@ pub struct PolicyAgent {
     answer_text: Option<String>,
     /// `(step, answer)` of every explicit-CoT call of the episode.
     cot_calls: Vec<(usize, String)>,
+    /// Stops this session has taken (the default stop count of a served step).
+    stops: usize,
+}
+
+impl PolicySession {
+    /// A fresh session for `instruction`; `id` (an episode or session id) seeds the sampling.
+    pub fn new(id: &str, instruction: &str) -> PolicySession {
+        PolicySession {
+            instruction: instruction.to_string(),
+            episode_hash: fnv1a(id),
+            ..Default::default()
+        }
+    }
+
+    /// The instruction of the session.
+    pub fn instruction(&self) -> &str {
+        &self.instruction
+    }
+
+    /// Number of history frames the next prompt would carry.
+    pub fn history_len(&self) -> usize {
+        self.history.len()
+    }
+
+    /// Actions already decided by the last model call and not yet taken, in order.
+    pub fn planned(&self) -> impl Iterator<Item = Action> + '_ {
+        self.queue.iter().copied()
+    }
+
+    /// Stops taken in this session.
+    pub fn stops(&self) -> usize {
+        self.stops
+    }
+
+    /// Model calls made in this session.
+    pub fn calls(&self) -> usize {
+        self.calls
+    }
+
+    /// Takes the already-decided actions a client executed open loop without sending their
+    /// observations (`n` of them, at most the planned ones): they count as taken, and the
+    /// server never saw the views between them, so those views are not in the history.
+    pub fn skip_planned(&mut self, n: usize) -> usize {
+        let mut k = 0;
+        while k < n {
+            let Some(a) = self.queue.pop_front() else {
+                break;
+            };
+            if let Some(prev) = self.last.take() {
+                push_history(&mut self.history, &mut self.queue, self.last_action, &prev);
+            }
+            self.last_action = Some(a);
+            self.steps += 1;
+            if a == Action::Stop {
+                // The next step has no previous view to apply the rule to: clear now.
+                self.stops += 1;
+                self.history.clear();
+                self.queue.clear();
+            }
+            k += 1;
+        }
+        k
+    }
+
+    /// Takes the text of the explicit-CoT answer of the latest step, if it made a call.
+    pub fn take_step_reasoning(&mut self) -> Option<String> {
+        self.cot_calls
+            .last()
+            .filter(|(step, _)| step + 1 == self.steps)
+            .map(|(_, t)| t.clone())
+    }
+}
+
+/// The history rule after an action: cleared after a `stop` (with the plan), else the previous
+/// front view is appended (the last [`MAX_HISTORY`] kept).
+fn push_history(
+    history: &mut VecDeque<RgbImage>,
+    queue: &mut VecDeque<Action>,
+    last_action: Option<Action>,
+    prev: &lhvln::Views,
+) {
+    if last_action == Some(Action::Stop) {
+        history.clear();
+        queue.clear();
+    } else {
+        history.push_back(prev.front.clone());
+        while history.len() > MAX_HISTORY {
+            history.pop_front();
+        }
+    }
+}
+
+/// The trained policy.
+pub struct PolicyAgent {
+    nav: NavModel,
+    opts: PolicyOptions,
+    /// The episode `eval` runs.
+    session: PolicySession,
 }
 
 impl PolicyAgent {
@@ -114,19 +214,7 @@ impl PolicyAgent {
         PolicyAgent {
             nav,
             opts,
-            instruction: String::new(),
-            episode_hash: 0,
-            history: VecDeque::new(),
-            last: None,
-            last_action: None,
-            queue: VecDeque::new(),
-            calls: 0,
-            parse_failures: 0,
-            model_seconds: 0.0,
-            last_text: None,
-            steps: 0,
-            answer_text: None,
-            cot_calls: Vec::new(),
+            session: PolicySession::default(),
         }
     }
 
@@ -135,9 +223,24 @@ impl PolicyAgent {
         &mut self.opts
     }
 
+    /// The agent's settings.
+    pub fn options(&self) -> &PolicyOptions {
+        &self.opts
+    }
+
     /// Number of history frames the next prompt would carry.
     pub fn history_len(&self) -> usize {
-        self.history.len()
+        self.session.history.len()
+    }
+
+    /// Frames in the embedding cache (content-keyed, shared by every session).
+    pub fn cached_frames(&self) -> usize {
+        self.nav.cached_frames()
+    }
+
+    /// Drops the frame-embedding cache (a server bounds it this way).
+    pub fn clear_frame_cache(&mut self) {
+        self.nav.clear_cache();
     }
 
     /// Times one model call with `history` as the history frames and `views` as the current
@@ -153,36 +256,43 @@ impl PolicyAgent {
         views: &lhvln::Views,
         stops: usize,
     ) -> Result<(f64, Vec<Action>)> {
-        self.instruction = instruction.to_string();
-        self.history = history.iter().cloned().collect();
+        self.session.instruction = instruction.to_string();
+        self.session.history = history.iter().cloned().collect();
         self.nav.clear_cache();
         if self.opts.cache_frames && !history.is_empty() {
             let frames: Vec<&RgbImage> = history.iter().collect();
             self.nav.embed_frames(&frames)?;
         }
         let t0 = Instant::now();
-        let actions = self.decide(views, stops)?;
-        self.answer_text = None;
-        Ok((t0.elapsed().as_secs_f64(), actions))
+        let mut session = std::mem::take(&mut self.session);
+        let actions = self.decide(&mut session, views, stops);
+        session.answer_text = None;
+        self.session = session;
+        Ok((t0.elapsed().as_secs_f64(), actions?))
     }
 
     /// The decoding of the current call: arg-max, or sampling seeded by (seed, episode, call).
-    fn sampling(&self) -> Sampling {
+    fn sampling(&self, s: &PolicySession) -> Sampling {
         if self.opts.temperature <= 0.0 {
             return Sampling::Greedy;
         }
-        let call = (self.calls as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        let call = (s.calls as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
         Sampling::Sample {
             temperature: self.opts.temperature,
             top_p: 1.0,
-            seed: self.opts.seed ^ self.episode_hash ^ call,
+            seed: self.opts.seed ^ s.episode_hash ^ call,
         }
     }
 
     /// Decides the next chunk of actions from the current views.
-    fn decide(&mut self, views: &lhvln::Views, stops: usize) -> Result<Vec<Action>> {
+    fn decide(
+        &mut self,
+        s: &mut PolicySession,
+        views: &lhvln::Views,
+        stops: usize,
+    ) -> Result<Vec<Action>> {
         let t0 = Instant::now();
-        self.calls += 1;
+        s.calls += 1;
         if !self.opts.cache_frames {
             self.nav.clear_cache();
         }
@@ -190,19 +300,19 @@ impl PolicyAgent {
         let text = build_user_prompt(
             mode,
             &PromptInput {
-                instruction: &self.instruction,
-                history_count: self.history.len(),
+                instruction: &s.instruction,
+                history_count: s.history.len(),
                 stop_count: stops,
                 window_size: WINDOW_SIZE,
             },
         );
-        let mut frames: Vec<&RgbImage> = self.history.iter().collect();
+        let mut frames: Vec<&RgbImage> = s.history.iter().collect();
         frames.extend([&views.left, &views.front, &views.right]);
         let (embeds, grids) = self.nav.embed_frames(&frames)?;
         let mut ids = self.nav.encode(&text, &grids, None)?.input_ids;
         let t = self.nav.tokens;
         let action_ids = self.nav.action_ids();
-        let sampling = self.sampling();
+        let sampling = self.sampling(s);
         let opts = if mode == Mode::NonCot {
             // The non-CoT answer's fixed prefix, then at most 5 action tokens.
             ids.extend([
@@ -245,13 +355,86 @@ impl PolicyAgent {
             let text = self.nav.tokenizer.decode(&out, false)?;
             let acts = parse_actions(&text, WINDOW_SIZE);
             if acts.is_empty() {
-                self.last_text = Some(text.clone());
+                s.last_text = Some(text.clone());
             }
-            self.answer_text = Some(text);
+            s.answer_text = Some(text);
             acts
         };
-        self.model_seconds += t0.elapsed().as_secs_f64();
+        s.model_seconds += t0.elapsed().as_secs_f64();
         Ok(actions)
+    }
+}
+
+impl PolicyAgent {
+    /// One step of `session`, as [`Agent::act`] takes it in `eval`: the history rule for the
+    /// previous action, then the next planned action or, with none left, a model call deciding
+    /// up to 5 (cut after a `stop`; an unparsed answer is a `stop`). `stops` is the prompt's
+    /// count of earlier stops.
+    pub fn step_session(
+        &mut self,
+        session: &mut PolicySession,
+        views: &Arc<lhvln::Views>,
+        stops: usize,
+    ) -> Result<Action> {
+        let s = session;
+        if let Some(prev) = s.last.take() {
+            push_history(&mut s.history, &mut s.queue, s.last_action, &prev);
+        }
+        s.last = Some(views.clone());
+        let action = match s.queue.pop_front() {
+            Some(a) => a,
+            None => {
+                let mut chunk = self.decide(s, views, stops)?;
+                if let Some(text) = s.answer_text.take() {
+                    s.cot_calls.push((s.steps, text));
+                }
+                if let Some(k) = chunk.iter().position(|&a| a == Action::Stop) {
+                    chunk.truncate(k + 1);
+                }
+                if chunk.is_empty() {
+                    s.parse_failures += 1;
+                    Action::Stop
+                } else {
+                    s.queue.extend(chunk);
+                    s.queue.pop_front().expect("non-empty")
+                }
+            }
+        };
+        s.last_action = Some(action);
+        s.steps += 1;
+        if action == Action::Stop {
+            s.stops += 1;
+        }
+        Ok(action)
+    }
+
+    /// The fields of an episode record about `session` (mode, calls, CoT answers, failures).
+    pub fn session_notes(&self, s: &PolicySession) -> serde_json::Map<String, serde_json::Value> {
+        let mut m = serde_json::Map::new();
+        m.insert("mode".into(), self.opts.mode.name().into());
+        m.insert("model_calls".into(), s.calls.into());
+        m.insert("model_seconds".into(), s.model_seconds.into());
+        if !s.cot_calls.is_empty() {
+            let calls: Vec<serde_json::Value> = s
+                .cot_calls
+                .iter()
+                .map(|(step, text)| {
+                    let text: String = text.chars().take(MAX_CALL_TEXT).collect();
+                    serde_json::json!({ "step": step, "text": text })
+                })
+                .collect();
+            m.insert("cot_calls".into(), calls.into());
+        }
+        if s.parse_failures > 0 {
+            m.insert("parse_failures".into(), s.parse_failures.into());
+            if let Some(t) = &s.last_text {
+                m.insert(
+                    "last_unparsed_answer".into(),
+                    t.chars().take(400).collect::<String>().into(),
+                );
+            }
+        }
+        m
     }
 }
 
@@ -261,19 +444,7 @@ impl Agent for PolicyAgent {
     }
 
     fn reset(&mut self, episode: &Episode) -> Result<()> {
-        self.instruction = episode.instruction.clone();
-        self.episode_hash = fnv1a(&episode.id);
-        self.history.clear();
-        self.queue.clear();
-        self.last = None;
-        self.last_action = None;
-        self.calls = 0;
-        self.parse_failures = 0;
-        self.model_seconds = 0.0;
-        self.last_text = None;
-        self.steps = 0;
-        self.answer_text = None;
-        self.cot_calls.clear();
+        self.session = PolicySession::new(&episode.id, &episode.instruction);
         self.nav.clear_cache();
         Ok(())
     }
@@ -284,68 +455,14 @@ impl Agent for PolicyAgent {
         stops_so_far: usize,
         _privileged: Option<Privileged>,
     ) -> Result<Action> {
-        if let Some(prev) = self.last.take() {
-            if self.last_action == Some(Action::Stop) {
-                self.history.clear();
-                self.queue.clear();
-            } else {
-                self.history.push_back(prev.front.clone());
-                while self.history.len() > MAX_HISTORY {
-                    self.history.pop_front();
-                }
-            }
-        }
-        self.last = Some(obs.views.clone());
-        let action = match self.queue.pop_front() {
-            Some(a) => a,
-            None => {
-                let mut chunk = self.decide(&obs.views, stops_so_far)?;
-                if let Some(text) = self.answer_text.take() {
-                    self.cot_calls.push((self.steps, text));
-                }
-                if let Some(k) = chunk.iter().position(|&a| a == Action::Stop) {
-                    chunk.truncate(k + 1);
-                }
-                if chunk.is_empty() {
-                    self.parse_failures += 1;
-                    Action::Stop
-                } else {
-                    self.queue.extend(chunk);
-                    self.queue.pop_front().expect("non-empty")
-                }
-            }
-        };
-        self.last_action = Some(action);
-        self.steps += 1;
-        Ok(action)
+        let mut session = std::mem::take(&mut self.session);
+        let r = self.step_session(&mut session, &obs.views, stops_so_far);
+        self.session = session;
+        r
     }
 
     fn episode_notes(&mut self) -> serde_json::Map<String, serde_json::Value> {
-        let mut m = serde_json::Map::new();
-        m.insert("mode".into(), self.opts.mode.name().into());
-        m.insert("model_calls".into(), self.calls.into());
-        m.insert("model_seconds".into(), self.model_seconds.into());
-        if !self.cot_calls.is_empty() {
-            let calls: Vec<serde_json::Value> = self
-                .cot_calls
-                .iter()
-                .map(|(step, text)| {
-                    let text: String = text.chars().take(MAX_CALL_TEXT).collect();
-                    serde_json::json!({ "step": step, "text": text })
-                })
-                .collect();
-            m.insert("cot_calls".into(), calls.into());
-        }
-        if self.parse_failures > 0 {
-            m.insert("parse_failures".into(), self.parse_failures.into());
-            if let Some(t) = &self.last_text {
-                m.insert(
-                    "last_unparsed_answer".into(),
-                    t.chars().take(400).collect::<String>().into(),
-                );
-            }
-        }
-        m
+        self.session_notes(&self.session)
     }
 }
 

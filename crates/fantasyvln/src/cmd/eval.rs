@@ -51,7 +51,9 @@ pub struct Args {
     /// Print the metrics as JSON (the object of `metrics --json`) instead of a table.
     #[arg(long)]
     json: bool,
-    /// Environment: `sim`, the embedded house simulator rebuilt from the scene id.
+    /// Environment: `sim`, the embedded house simulator rebuilt from the scene id, or
+    /// `http://HOST:PORT`, a simulator serving fvln-env v1 (`fantasyvln sim serve`, the Habitat
+    /// server in `tools/habitat_env`); episodes still come from `--data`.
     #[arg(long, default_value = "sim")]
     env: String,
     /// Start from the official random navigable pose (seeded) instead of the expert start.
@@ -127,19 +129,36 @@ fn build_agent(spec: &AgentSpec) -> anyhow::Result<Box<dyn Agent>> {
 }
 
 /// Builds the environment for an episode. `sim` rebuilds the embedded house of the episode's
-/// scene once per scene and shares its world between episodes.
-struct EnvMaker {
-    kind: String,
+/// scene once per scene and shares its world between episodes; `http://HOST:PORT` drives a
+/// remote simulator over fvln-env v1 (`fantasyvln sim serve`, `tools/habitat_env`).
+pub(crate) struct EnvMaker {
+    remote: Option<lhvln::remote::Client>,
     root: PathBuf,
     worlds: Mutex<HashMap<String, Arc<housesim::World>>>,
     size: Mutex<Option<u32>>,
 }
 
 impl EnvMaker {
-    fn new(kind: &str, root: &Path) -> anyhow::Result<EnvMaker> {
-        anyhow::ensure!(kind == "sim", "unknown env {kind:?} (expected sim)");
+    pub(crate) fn new(kind: &str, root: &Path) -> anyhow::Result<EnvMaker> {
+        let remote = if kind.starts_with("http://") {
+            let client = lhvln::remote::Client::new(kind)?;
+            let h = client
+                .hello()
+                .with_context(|| format!("--env {kind}: no fvln-env v1 server answers there"))?;
+            eprintln!(
+                "eval: remote env {kind}: {} ({}), views {}x{}",
+                h.server, h.simulator, h.sensors.size, h.sensors.size
+            );
+            Some(client)
+        } else {
+            anyhow::ensure!(
+                kind == "sim",
+                "unknown env {kind:?} (expected sim or http://HOST:PORT)"
+            );
+            None
+        };
         Ok(EnvMaker {
-            kind: kind.to_string(),
+            remote,
             root: root.to_path_buf(),
             worlds: Mutex::new(HashMap::new()),
             size: Mutex::new(None),
@@ -147,7 +166,14 @@ impl EnvMaker {
     }
 
     fn make(&self, ep: &Episode) -> anyhow::Result<Box<dyn Env>> {
-        debug_assert_eq!(self.kind, "sim");
+        if let Some(c) = &self.remote {
+            return Ok(Box::new(c.env(ep)));
+        }
+        Ok(Box::new(self.house(ep)?))
+    }
+
+    /// The embedded house of the episode's scene.
+    pub(crate) fn house(&self, ep: &Episode) -> anyhow::Result<housesim::HouseEnv> {
         let cached = self
             .worlds
             .lock()
@@ -156,7 +182,7 @@ impl EnvMaker {
             .cloned();
         let size = *self.size.lock().unwrap_or_else(|e| e.into_inner());
         if let (Some(world), Some(size)) = (cached, size) {
-            return Ok(Box::new(housesim::HouseEnv::new(world, size)));
+            return Ok(housesim::HouseEnv::new(world, size));
         }
         let env = housesim::HouseEnv::for_scene(&self.root, &ep.scene)?;
         let size = housesim::SimParams::read(&self.root)?.size;
@@ -165,7 +191,7 @@ impl EnvMaker {
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .insert(ep.scene.clone(), env.world().clone());
-        Ok(Box::new(env))
+        Ok(env)
     }
 }
 

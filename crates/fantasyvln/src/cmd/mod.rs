@@ -2,6 +2,7 @@
 //! process exit code (0 success; checks return 1 on FAIL) or an error.
 
 pub mod ablation;
+pub mod env_server;
 pub mod eval;
 pub mod flags;
 pub mod metrics;
@@ -11,6 +12,7 @@ pub mod prepare;
 pub mod pretrain;
 pub mod quickstart;
 pub mod report;
+pub mod serve;
 pub mod sim;
 pub mod train;
 pub mod var;

@@ -17,6 +17,23 @@ pub enum Cmd {
     View(ViewArgs),
     /// Print simulator steps per second (3 views) and dataset generation throughput.
     Bench(BenchArgs),
+    /// Serve the embedded simulator over the remote-env protocol fvln-env v1 (msgpack over
+    /// HTTP keep-alive) for `eval --env http://HOST:PORT`.
+    Serve(ServeArgs),
+}
+
+/// Arguments of `sim serve`.
+#[derive(clap::Args)]
+pub struct ServeArgs {
+    /// Dataset directory made by `sim gen` (its houses and episodes are served).
+    #[arg(long)]
+    data: PathBuf,
+    /// Address to bind (127.0.0.1: this machine only).
+    #[arg(long, default_value = "127.0.0.1")]
+    host: String,
+    /// Port (0 picks a free one; the chosen address is printed).
+    #[arg(long, default_value_t = 8765)]
+    port: u16,
 }
 
 /// Arguments of `sim gen`.
@@ -85,6 +102,7 @@ pub fn run(cmd: Cmd) -> anyhow::Result<i32> {
         Cmd::Gen(a) => gen(a),
         Cmd::View(a) => view(a),
         Cmd::Bench(a) => bench(a),
+        Cmd::Serve(a) => serve(a),
     }
 }
 
@@ -219,4 +237,39 @@ fn bench(a: BenchArgs) -> anyhow::Result<i32> {
         rayon::current_num_threads()
     );
     Ok(0)
+}
+
+fn serve(a: ServeArgs) -> anyhow::Result<i32> {
+    use lhvln::remote::{action_names, Hello, Host, Sensors, VERSION};
+    let params = SimParams::read(&a.data)?;
+    let dataset = lhvln::format::Dataset::open(&a.data)?;
+    let maker = std::sync::Arc::new(super::eval::EnvMaker::new("sim", &a.data)?);
+    let hello = Hello {
+        v: VERSION,
+        server: concat!("fantasyvln-sim/", env!("CARGO_PKG_VERSION")).into(),
+        simulator: "housesim".into(),
+        actions: action_names(),
+        action_space: [
+            ("move_forward".to_string(), 0.25),
+            ("turn_left".to_string(), 30.0),
+            ("turn_right".to_string(), 30.0),
+        ]
+        .into_iter()
+        .collect(),
+        sensors: Sensors {
+            views: vec!["left".into(), "front".into(), "right".into()],
+            size: params.size,
+        },
+        success_distance: 1.0,
+        max_steps: 500,
+    };
+    let host = Host::new(
+        hello,
+        Box::new(move |ep| Ok(Box::new(maker.house(ep)?) as Box<dyn lhvln::Env + Send>)),
+        Box::new(move |split, step_tasks| {
+            let split: lhvln::format::Split = split.parse()?;
+            dataset.episodes(split, step_tasks)
+        }),
+    );
+    super::env_server::serve_blocking(&format!("{}:{}", a.host, a.port), host, &a.data)
 }
