@@ -264,7 +264,7 @@ pub struct ErrorMsg {
 }
 
 #[derive(Serialize, Deserialize)]
-struct Ok<T> {
+struct OkReply<T> {
     ok: bool,
     #[serde(flatten)]
     body: T,
@@ -343,7 +343,7 @@ struct ActionReply {
     action: String,
 }
 
-#[derive(Serialize, Deserialize)]
+#[derive(Debug, Serialize, Deserialize)]
 struct Empty {}
 
 fn encode<T: Serialize>(v: &T) -> Vec<u8> {
@@ -673,7 +673,7 @@ impl Host {
                 .map_err(bad("bad_request", 400))
         }
         fn ok<T: Serialize>(body: T) -> Result<Vec<u8>, Failure> {
-            Ok(encode(&Ok { ok: true, body }))
+            Ok(encode(&OkReply { ok: true, body }))
         }
         let with_env = |id: u64, f: &mut dyn FnMut(&mut dyn Env) -> anyhow::Result<Vec<u8>>| {
             let env = self.env(id)?;
@@ -739,7 +739,7 @@ impl Host {
                 }
                 with_env(r.env, &mut |env| {
                     env.apply(action)?;
-                    Ok(encode(&Ok {
+                    Ok(encode(&OkReply {
                         ok: true,
                         body: PoseReply {
                             pose: env.pose().into(),
@@ -751,7 +751,7 @@ impl Host {
                 let r: EnvReq = req(body, op)?;
                 with_env(r.env, &mut |env| {
                     let o = env.observe()?;
-                    Ok(encode(&Ok {
+                    Ok(encode(&OkReply {
                         ok: true,
                         body: ObserveReply {
                             views: ViewsMsg {
@@ -768,7 +768,7 @@ impl Host {
                 let r: StageReq = req(body, op)?;
                 with_env(r.env, &mut |env| {
                     let distance = env.distance_to_target(r.stage)?;
-                    Ok(encode(&Ok {
+                    Ok(encode(&OkReply {
                         ok: true,
                         body: DistanceReply { distance },
                     }))
@@ -778,7 +778,7 @@ impl Host {
                 let r: StageReq = req(body, op)?;
                 with_env(r.env, &mut |env| {
                     let a = env.expert_action(r.stage)?;
-                    Ok(encode(&Ok {
+                    Ok(encode(&OkReply {
                         ok: true,
                         body: ActionReply {
                             action: a.name().into(),

@@ -499,7 +499,7 @@ mod tests {
         let bad = Value::Map(vec![(Value::from("session"), Value::from("../etc"))]);
         let e = StepRequest::from_msgpack(&bad, 8).unwrap_err();
         assert!(e.to_string().contains("session"), "{e}");
-        assert!(unpack(b"\xc1").is_err());
+        assert!(unpack(b"\x92\x01").is_err());
     }
 
     #[test]
