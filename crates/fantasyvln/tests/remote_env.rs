@@ -68,7 +68,16 @@ fn records(path: &Path) -> Vec<Value> {
 
 fn eval(data: &Path, env: &str, out: &Path, extra: &[&str]) -> Vec<Value> {
     let mut args = vec![
-        "eval", "--data", s(data), "--split", "all", "--env", env, "--out", s(out), "--json",
+        "eval",
+        "--data",
+        s(data),
+        "--split",
+        "all",
+        "--env",
+        env,
+        "--out",
+        s(out),
+        "--json",
     ];
     args.extend_from_slice(extra);
     run(&args);
@@ -81,7 +90,16 @@ fn remote_env_eval_equals_in_process_eval() {
     let data = tmp.path().join("sim");
     sim_gen(
         &data,
-        &["--scenes", "2", "--tasks-per-scene", "2", "--seed", "5", "--size", "64"],
+        &[
+            "--scenes",
+            "2",
+            "--tasks-per-scene",
+            "2",
+            "--seed",
+            "5",
+            "--size",
+            "64",
+        ],
     );
     let served = sim_serve(&data);
     let ck = tmp.path().join("model");
@@ -99,7 +117,14 @@ fn remote_env_eval_equals_in_process_eval() {
         ("oracle", vec!["--agent", "oracle", "--jobs", "2"]),
         (
             "random",
-            vec!["--agent", "random", "--seed", "3", "--random-start", "--step-tasks"],
+            vec![
+                "--agent",
+                "random",
+                "--seed",
+                "3",
+                "--random-start",
+                "--step-tasks",
+            ],
         ),
         (
             "policy",
@@ -122,7 +147,12 @@ fn remote_env_eval_equals_in_process_eval() {
         ),
     ];
     for (name, extra) in &runs {
-        let local = eval(&data, "sim", &tmp.path().join(format!("{name}-local.jsonl")), extra);
+        let local = eval(
+            &data,
+            "sim",
+            &tmp.path().join(format!("{name}-local.jsonl")),
+            extra,
+        );
         let remote = eval(
             &data,
             &served.url,
@@ -144,7 +174,16 @@ fn a_remote_env_that_is_not_there_is_named() {
     let data = tmp.path().join("sim");
     sim_gen(
         &data,
-        &["--scenes", "1", "--tasks-per-scene", "1", "--seed", "5", "--size", "32"],
+        &[
+            "--scenes",
+            "1",
+            "--tasks-per-scene",
+            "1",
+            "--seed",
+            "5",
+            "--size",
+            "32",
+        ],
     );
     let e = run_err(&[
         "eval",
@@ -159,9 +198,19 @@ fn a_remote_env_that_is_not_there_is_named() {
         "--out",
         s(&tmp.path().join("o.jsonl")),
     ]);
-    assert!(e.contains("http://127.0.0.1:9") && e.contains("fvln-env"), "{e}");
+    assert!(
+        e.contains("http://127.0.0.1:9") && e.contains("fvln-env"),
+        "{e}"
+    );
     let e = run_err(&[
-        "eval", "--data", s(&data), "--agent", "oracle", "--env", "habitat", "--out",
+        "eval",
+        "--data",
+        s(&data),
+        "--agent",
+        "oracle",
+        "--env",
+        "habitat",
+        "--out",
         s(&tmp.path().join("o.jsonl")),
     ]);
     assert!(e.contains("http://HOST:PORT"), "{e}");

@@ -458,9 +458,11 @@ fn decode_reply<R: serde::de::DeserializeOwned>(bytes: &[u8]) -> anyhow::Result<
     struct Status {
         ok: bool,
     }
-    let st: Status = rmp_serde::from_slice(bytes).context("the reply is not a msgpack map with \"ok\"")?;
+    let st: Status =
+        rmp_serde::from_slice(bytes).context("the reply is not a msgpack map with \"ok\"")?;
     if !st.ok {
-        let e: ErrorMsg = rmp_serde::from_slice(bytes).context("an error reply without error/message")?;
+        let e: ErrorMsg =
+            rmp_serde::from_slice(bytes).context("an error reply without error/message")?;
         anyhow::bail!("{}: {}", e.error, e.message);
     }
     rmp_serde::from_slice(bytes).context("decoding the reply")
@@ -825,7 +827,11 @@ mod tests {
         assert!(b.to_image(4).unwrap_err().to_string().contains("1..=4"));
         let mut c = b.clone();
         c.shape = vec![3, 5, 4];
-        assert!(c.to_image(16).unwrap_err().to_string().contains("[H, W, 3]"));
+        assert!(c
+            .to_image(16)
+            .unwrap_err()
+            .to_string()
+            .contains("[H, W, 3]"));
         c.shape = vec![3, 5, 3];
         c.dtype = "<f4".into();
         assert!(c.to_image(16).unwrap_err().to_string().contains("uint8"));
@@ -856,10 +862,16 @@ mod tests {
         assert!(e.starts_with("unknown_env: env 9 is unknown"), "{e}");
         let (st, body) = host.handle("fly", b"");
         assert_eq!(st, 404);
-        assert!(decode_reply::<Empty>(&body).unwrap_err().to_string().contains("unknown op"));
+        assert!(decode_reply::<Empty>(&body)
+            .unwrap_err()
+            .to_string()
+            .contains("unknown op"));
         let (st, body) = host.handle("step", b"\x01\x02");
         assert_eq!(st, 400);
-        assert!(decode_reply::<Empty>(&body).unwrap_err().to_string().starts_with("bad_request"));
+        assert!(decode_reply::<Empty>(&body)
+            .unwrap_err()
+            .to_string()
+            .starts_with("bad_request"));
         let (st, body) = host.handle("hello", &encode(&Empty {}));
         assert_eq!(st, 200);
         assert_eq!(decode_reply::<Hello>(&body).unwrap().v, VERSION);

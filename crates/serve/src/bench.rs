@@ -123,7 +123,13 @@ async fn client(
     };
     let mut step = 0usize;
     while Instant::now() < deadline {
-        let obs = observation(instruction, &frames[step % frames.len()], None, step == 0, None);
+        let obs = observation(
+            instruction,
+            &frames[step % frames.len()],
+            None,
+            step == 0,
+            None,
+        );
         let bytes = pack(&obs);
         let t0 = Instant::now();
         ws.send(Message::Binary(bytes.into())).await?;

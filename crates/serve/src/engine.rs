@@ -209,7 +209,9 @@ impl<P: Policy> Worker<P> {
         ServeError::new(
             404,
             "unknown_session",
-            format!("session {id:?} {what}; send reset: true with an instruction to start it again"),
+            format!(
+                "session {id:?} {what}; send reset: true with an instruction to start it again"
+            ),
         )
     }
 
@@ -228,7 +230,11 @@ impl<P: Policy> Worker<P> {
             Some(id) => id,
             None => {
                 self.counter += 1;
-                format!("s{}-{:08x}", self.counter, self.salt as u32 ^ self.counter as u32)
+                format!(
+                    "s{}-{:08x}",
+                    self.counter,
+                    self.salt as u32 ^ self.counter as u32
+                )
             }
         };
         let exists = self.sessions.contains_key(&id);
@@ -240,9 +246,10 @@ impl<P: Policy> Worker<P> {
             return Err(self.unknown(&id));
         }
         if !exists || req.reset || instruction_changed {
-            let instruction = req.instruction.as_deref().ok_or_else(|| {
-                ServeError::bad("\"instruction\" is required to start a session")
-            })?;
+            let instruction = req
+                .instruction
+                .as_deref()
+                .ok_or_else(|| ServeError::bad("\"instruction\" is required to start a session"))?;
             if !exists {
                 while self.sessions.len() >= self.limits.max_sessions.max(1) {
                     let Some(k) = self
@@ -255,7 +262,10 @@ impl<P: Policy> Worker<P> {
                     };
                     self.sessions.remove(&k);
                     self.stats.evicted += 1;
-                    tracing::info!("session {k:?} evicted (at most {})", self.limits.max_sessions);
+                    tracing::info!(
+                        "session {k:?} evicted (at most {})",
+                        self.limits.max_sessions
+                    );
                     self.forget(k, "evicted");
                 }
             }
@@ -412,11 +422,20 @@ impl Engine {
                 ))
             }
             Err(TrySendError::Disconnected(_)) => {
-                return Err(ServeError::new(503, "shutting_down", "the policy has stopped"))
+                return Err(ServeError::new(
+                    503,
+                    "shutting_down",
+                    "the policy has stopped",
+                ))
             }
         }
-        rx.await
-            .unwrap_or_else(|_| Err(ServeError::new(500, "policy_error", "the policy thread ended")))
+        rx.await.unwrap_or_else(|_| {
+            Err(ServeError::new(
+                500,
+                "policy_error",
+                "the policy thread ended",
+            ))
+        })
     }
 
     /// Drops a session (its WebSocket closed). Best effort.

@@ -21,11 +21,7 @@ pub fn unpack(bytes: &[u8]) -> Result<Value> {
     let mut rd = bytes;
     let v = rmpv::decode::read_value_with_max_depth(&mut rd, MAX_DEPTH)
         .context("the frame is not msgpack")?;
-    anyhow::ensure!(
-        rd.is_empty(),
-        "{} bytes follow the msgpack value",
-        rd.len()
-    );
+    anyhow::ensure!(rd.is_empty(), "{} bytes follow the msgpack value", rd.len());
     Ok(v)
 }
 
@@ -242,7 +238,11 @@ impl StepRequest {
             match obj.get(k) {
                 None | Some(serde_json::Value::Null) => Ok(None),
                 Some(serde_json::Value::String(s)) => {
-                    anyhow::ensure!(s.len() <= max, "\"{k}\" is {} bytes (at most {max})", s.len());
+                    anyhow::ensure!(
+                        s.len() <= max,
+                        "\"{k}\" is {} bytes (at most {max})",
+                        s.len()
+                    );
                     Ok(Some(s.clone()))
                 }
                 Some(_) => bail!("\"{k}\" must be a string"),
@@ -362,7 +362,10 @@ impl StepReply {
             ),
             (Value::from("session"), Value::from(self.session.as_str())),
             (Value::from("model_call"), Value::Boolean(self.model_call)),
-            (Value::from("stop_count"), Value::from(self.stop_count as u64)),
+            (
+                Value::from("stop_count"),
+                Value::from(self.stop_count as u64),
+            ),
             (
                 Value::from("server_timing"),
                 Value::Map(vec![
@@ -411,7 +414,9 @@ impl StepReply {
                 .and_then(text)
                 .context("no session")?
                 .to_string(),
-            model_call: get(v, "model_call").and_then(|x| x.as_bool()).unwrap_or(false),
+            model_call: get(v, "model_call")
+                .and_then(|x| x.as_bool())
+                .unwrap_or(false),
             stop_count: get(v, "stop_count").and_then(|x| x.as_u64()).unwrap_or(0) as usize,
             reasoning: get(v, "reasoning").and_then(text).map(str::to_string),
             infer_ms: ms("infer_ms"),
@@ -478,7 +483,10 @@ mod tests {
             (Value::from("__ndarray__"), Value::Boolean(true)),
             (Value::from("data"), Value::Binary(vec![9; 12])),
             (Value::from("dtype"), Value::from("<u1")),
-            (Value::from("shape"), Value::Array(vec![2u64.into(), 2u64.into(), 3u64.into()])),
+            (
+                Value::from("shape"),
+                Value::Array(vec![2u64.into(), 2u64.into(), 3u64.into()]),
+            ),
         ]);
         let a = decode_ndarray(&s).unwrap().unwrap();
         assert_eq!(array_image(&a, 8).unwrap().get_pixel(1, 1).0, [9, 9, 9]);

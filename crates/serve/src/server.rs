@@ -69,7 +69,10 @@ fn authorized(cfg: &ServerConfig, headers: &HeaderMap) -> Result<(), ServeError>
     let given = headers
         .get(axum::http::header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Api-Key ").or_else(|| v.strip_prefix("Bearer ")));
+        .and_then(|v| {
+            v.strip_prefix("Api-Key ")
+                .or_else(|| v.strip_prefix("Bearer "))
+        });
     match given {
         Some(g) if constant_time_eq(g.trim().as_bytes(), key.as_bytes()) => Ok(()),
         Some(_) => Err(ServeError::new(401, "unauthorized", "wrong API key")),
@@ -116,10 +119,7 @@ async fn act(State(app): State<Arc<App>>, req: Request) -> Response {
             return error_response(&ServeError::new(
                 413,
                 "too_large",
-                format!(
-                    "the request body exceeds {} bytes",
-                    limits.max_body_bytes
-                ),
+                format!("the request body exceeds {} bytes", limits.max_body_bytes),
             ))
         }
     };
@@ -189,10 +189,13 @@ async fn connection(app: Arc<App>, mut socket: WebSocket) {
         let bytes = match msg {
             Message::Binary(b) => b,
             Message::Text(_) => {
-                let e = ServeError::bad(
-                    "send observations as binary msgpack frames (openpi protocol)",
-                );
-                if socket.send(Message::Text(e.to_string().into())).await.is_err() {
+                let e =
+                    ServeError::bad("send observations as binary msgpack frames (openpi protocol)");
+                if socket
+                    .send(Message::Text(e.to_string().into()))
+                    .await
+                    .is_err()
+                {
                     break;
                 }
                 continue;
@@ -211,8 +214,7 @@ async fn connection(app: Arc<App>, mut socket: WebSocket) {
                 ),
             ))
         } else {
-            match unpack(&bytes)
-                .and_then(|v| StepRequest::from_msgpack(&v, limits.max_image_side))
+            match unpack(&bytes).and_then(|v| StepRequest::from_msgpack(&v, limits.max_image_side))
             {
                 Ok(req) => {
                     if req.session.is_none() {
@@ -308,8 +310,7 @@ fn router(app: Arc<App>) -> Router {
 /// until [`Running::stop`] or, with `handle_signals`, SIGINT/SIGTERM: then it stops accepting,
 /// closes WebSockets with 1001 ("going away") and lets requests in flight finish.
 pub fn spawn(addr: &str, engine: Engine, cfg: ServerConfig) -> Result<Running> {
-    let listener =
-        std::net::TcpListener::bind(addr).with_context(|| format!("binding {addr}"))?;
+    let listener = std::net::TcpListener::bind(addr).with_context(|| format!("binding {addr}"))?;
     listener.set_nonblocking(true)?;
     let bound = listener.local_addr()?;
     let (stop, stop_rx) = watch::channel(false);

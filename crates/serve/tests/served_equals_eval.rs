@@ -124,8 +124,14 @@ fn served_actions_equal_eval_actions() -> Result<()> {
     ] {
         let mut agent = PolicyAgent::load(&dir, opts)?;
         let episodes = [
-            (episode("ep-1", "Go to the sofa in the living room"), frames(24, 1)),
-            (episode("ep-2", "Find the towel in the bathroom, then the bed"), frames(12, 2)),
+            (
+                episode("ep-1", "Go to the sofa in the living room"),
+                frames(24, 1),
+            ),
+            (
+                episode("ep-2", "Find the towel in the bathroom, then the bed"),
+                frames(12, 2),
+            ),
         ];
         let expected: Vec<Vec<Action>> = episodes
             .iter()
@@ -134,7 +140,8 @@ fn served_actions_equal_eval_actions() -> Result<()> {
         drop(agent);
         if opts.temperature > 0.0 {
             assert!(
-                expected[0].contains(&Action::Stop) && expected[0].iter().any(|&a| a != Action::Stop),
+                expected[0].contains(&Action::Stop)
+                    && expected[0].iter().any(|&a| a != Action::Stop),
                 "the sampled run should mix stops and moves to test the history rule: {:?}",
                 expected[0]
             );
@@ -147,10 +154,16 @@ fn served_actions_equal_eval_actions() -> Result<()> {
             serve::Limits::default(),
         )?;
         let server = serve::spawn("127.0.0.1:0", engine, Default::default())?;
-        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()?;
         for ((ep, obs), want) in episodes.iter().zip(&expected) {
             let (got, calls) = rt.block_on(served_actions(server.addr, ep, obs))?;
-            assert_eq!(&got, want, "episode {} (temperature {})", ep.id, opts.temperature);
+            assert_eq!(
+                &got, want,
+                "episode {} (temperature {})",
+                ep.id, opts.temperature
+            );
             assert!(calls >= 1 && calls <= obs.len());
         }
         // The same episode again in the same session after a reset: the same actions.

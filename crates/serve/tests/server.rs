@@ -45,7 +45,10 @@ impl Policy for Scripted {
         if s.instruction.contains("slow") {
             std::thread::sleep(Duration::from_millis(300));
         }
-        anyhow::ensure!(!s.instruction.contains("fail"), "the policy failed on purpose");
+        anyhow::ensure!(
+            !s.instruction.contains("fail"),
+            "the policy failed on purpose"
+        );
         s.steps += 1;
         Ok(Decision {
             actions: vec![Action::MoveForward, Action::TurnLeft],
@@ -79,9 +82,8 @@ fn start(limits: Limits, api_key: Option<&str>) -> serve::Running {
     .unwrap()
 }
 
-type Ws = tokio_tungstenite::WebSocketStream<
-    tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>,
->;
+type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
 async fn connect(addr: SocketAddr, key: Option<&str>) -> Result<(Ws, Value)> {
     let mut req = format!("ws://{addr}").into_client_request()?;
@@ -141,21 +143,37 @@ fn openpi_framing_metadata_then_msgpack_replies_and_errors_as_text() {
     let server = start(Limits::default(), None);
     rt().block_on(async {
         let (mut ws, meta) = connect(server.addr, None).await.unwrap();
-        assert_eq!(get(&meta, "model").and_then(|m| m.as_str()), Some("scripted"));
+        assert_eq!(
+            get(&meta, "model").and_then(|m| m.as_str()),
+            Some("scripted")
+        );
         // The connection's own session (no `session` field), as openpi-client sends it.
         let v = views(8);
-        let r = ok(send(&mut ws, &observation("go to the sofa", &v, None, false, Some(1))).await);
+        let r = ok(send(
+            &mut ws,
+            &observation("go to the sofa", &v, None, false, Some(1)),
+        )
+        .await);
         assert_eq!(r.actions, vec![Action::MoveForward, Action::TurnLeft]);
         assert_eq!(r.stop_count, 1);
         assert!(r.infer_ms >= 0.0 && r.queue_ms >= 0.0);
         assert_eq!(r.reasoning.as_deref(), Some("step 1"));
         let own = r.session.clone();
-        let r = ok(send(&mut ws, &observation("go to the sofa", &v, None, false, None)).await);
-        assert_eq!((r.session.as_str(), r.reasoning.as_deref()), (own.as_str(), Some("step 2")));
+        let r = ok(send(
+            &mut ws,
+            &observation("go to the sofa", &v, None, false, None),
+        )
+        .await);
+        assert_eq!(
+            (r.session.as_str(), r.reasoning.as_deref()),
+            (own.as_str(), Some("step 2"))
+        );
         // The raw reply is a msgpack map with server_timing, as openpi clients read it.
-        ws.send(Message::Binary(pack(&observation("go to the sofa", &v, None, false, None)).into()))
-            .await
-            .unwrap();
+        ws.send(Message::Binary(
+            pack(&observation("go to the sofa", &v, None, false, None)).into(),
+        ))
+        .await
+        .unwrap();
         let Message::Binary(raw) = ws.next().await.unwrap().unwrap() else {
             panic!("binary reply expected")
         };
@@ -171,7 +189,10 @@ fn openpi_framing_metadata_then_msgpack_replies_and_errors_as_text() {
         assert!(e.contains("binary msgpack"), "{e}");
         let mut bad = observation("go", &v, None, false, None);
         if let Value::Map(m) = &mut bad {
-            let images = m.iter_mut().find(|(k, _)| k.as_str() == Some("images")).unwrap();
+            let images = m
+                .iter_mut()
+                .find(|(k, _)| k.as_str() == Some("images"))
+                .unwrap();
             images.1 = Value::Map(vec![(Value::from("left"), openpi::image_ndarray(&v.left))]);
         }
         let e = err(send(&mut ws, &bad).await);
@@ -179,7 +200,10 @@ fn openpi_framing_metadata_then_msgpack_replies_and_errors_as_text() {
         let mut bad = observation("go", &v, None, false, None);
         let arr = openpi::ndarray(vec![0; 8 * 8 * 3 * 4], "<f4", &[8, 8, 3]);
         if let Value::Map(m) = &mut bad {
-            let images = m.iter_mut().find(|(k, _)| k.as_str() == Some("images")).unwrap();
+            let images = m
+                .iter_mut()
+                .find(|(k, _)| k.as_str() == Some("images"))
+                .unwrap();
             images.1 = Value::Map(vec![
                 (Value::from("left"), arr.clone()),
                 (Value::from("front"), arr.clone()),
@@ -188,12 +212,23 @@ fn openpi_framing_metadata_then_msgpack_replies_and_errors_as_text() {
         }
         let e = err(send(&mut ws, &bad).await);
         assert!(e.contains("uint8"), "{e}");
-        let r = ok(send(&mut ws, &observation("go to the sofa", &v, None, false, None)).await);
+        let r = ok(send(
+            &mut ws,
+            &observation("go to the sofa", &v, None, false, None),
+        )
+        .await);
         assert_eq!(r.reasoning.as_deref(), Some("step 4"));
         // A policy failure is an error frame too; the connection stays.
         let e = err(send(&mut ws, &observation("fail now", &v, Some("f"), true, None)).await);
-        assert!(e.starts_with("policy_error") && e.contains("on purpose"), "{e}");
-        ok(send(&mut ws, &observation("go to the sofa", &v, None, false, None)).await);
+        assert!(
+            e.starts_with("policy_error") && e.contains("on purpose"),
+            "{e}"
+        );
+        ok(send(
+            &mut ws,
+            &observation("go to the sofa", &v, None, false, None),
+        )
+        .await);
     });
     // GET / without an upgrade says what the port is; /healthz answers OK.
     let body = http_get(server.addr, "/healthz").unwrap();
@@ -273,10 +308,16 @@ fn sessions_continue_reset_and_unknown_ones_are_refused() {
     let (st, r) = act(a, &act_body("go", 8, None, false), None);
     assert_eq!(st, 200, "{r}");
     let id = r["session"].as_str().unwrap().to_string();
-    assert_eq!(r["actions"], serde_json::json!(["move_forward", "turn_left"]));
+    assert_eq!(
+        r["actions"],
+        serde_json::json!(["move_forward", "turn_left"])
+    );
     assert_eq!(r["reasoning"], "step 1");
     let (_, r) = act(a, &act_body("go", 8, Some(&id), false), None);
-    assert_eq!((r["session"].as_str(), r["reasoning"].as_str()), (Some(id.as_str()), Some("step 2")));
+    assert_eq!(
+        (r["session"].as_str(), r["reasoning"].as_str()),
+        (Some(id.as_str()), Some("step 2"))
+    );
     // reset: a new episode in the same session.
     let (_, r) = act(a, &act_body("go", 8, Some(&id), true), None);
     assert_eq!(r["reasoning"], "step 1");
@@ -287,7 +328,11 @@ fn sessions_continue_reset_and_unknown_ones_are_refused() {
     assert_eq!(r["reasoning"], "step 1");
     // A client-named session must be started with reset.
     let (st, r) = act(a, &act_body("go", 8, Some("mine"), false), None);
-    assert_eq!((st, r["error"].as_str()), (404, Some("unknown_session")), "{r}");
+    assert_eq!(
+        (st, r["error"].as_str()),
+        (404, Some("unknown_session")),
+        "{r}"
+    );
     assert!(r["message"].as_str().unwrap().contains("reset"), "{r}");
     let (st, _) = act(a, &act_body("go", 8, Some("mine"), true), None);
     assert_eq!(st, 200);
@@ -295,9 +340,16 @@ fn sessions_continue_reset_and_unknown_ones_are_refused() {
     let (st, r) = act(a, &serde_json::json!({"session": "x", "reset": true}), None);
     assert_eq!(st, 400);
     assert!(r["message"].as_str().unwrap().contains("images"), "{r}");
-    let (st, r) = act(a, &serde_json::json!({"images": act_body("g", 8, None, false)["images"]}), None);
+    let (st, r) = act(
+        a,
+        &serde_json::json!({"images": act_body("g", 8, None, false)["images"]}),
+        None,
+    );
     assert_eq!(st, 400);
-    assert!(r["message"].as_str().unwrap().contains("instruction"), "{r}");
+    assert!(
+        r["message"].as_str().unwrap().contains("instruction"),
+        "{r}"
+    );
     // Two WebSocket connections have two sessions.
     rt().block_on(async {
         let (mut w1, _) = connect(a, None).await.unwrap();
@@ -329,7 +381,11 @@ fn limits_refuse_clearly_and_the_server_keeps_serving() {
     let key = Some("sesame");
     // Wrong or missing key: 401 on /act and on the upgrade; /healthz needs none.
     let (st, r) = act(a, &act_body("go", 8, None, false), Some("guess"));
-    assert_eq!((st, r["error"].as_str()), (401, Some("unauthorized")), "{r}");
+    assert_eq!(
+        (st, r["error"].as_str()),
+        (401, Some("unauthorized")),
+        "{r}"
+    );
     assert!(r["message"].as_str().unwrap().contains("wrong API key"));
     let (st, r) = act(a, &act_body("go", 8, None, false), None);
     assert_eq!(st, 401);
@@ -371,7 +427,11 @@ fn limits_refuse_clearly_and_the_server_keeps_serving() {
     let handles: Vec<_> = (0..4)
         .map(|k| {
             std::thread::spawn(move || {
-                act(a, &act_body("slow", 8, Some(&format!("slow{k}")), true), Some("sesame"))
+                act(
+                    a,
+                    &act_body("slow", 8, Some(&format!("slow{k}")), true),
+                    Some("sesame"),
+                )
             })
         })
         .collect();
@@ -380,7 +440,10 @@ fn limits_refuse_clearly_and_the_server_keeps_serving() {
     let busy = results.iter().filter(|(st, _)| *st == 503).count();
     assert!(busy >= 1, "{results:?}");
     for (st, r) in &results {
-        assert!(*st == 200 || (*st == 503 && r["error"] == "busy"), "{st} {r}");
+        assert!(
+            *st == 200 || (*st == 503 && r["error"] == "busy"),
+            "{st} {r}"
+        );
     }
     let (st, _) = act(a, &act_body("go", 8, None, false), key);
     assert_eq!(st, 200);

@@ -103,10 +103,7 @@ fn start(p: &PolicyArgs) -> anyhow::Result<(serve::Engine, serde_json::Value)> {
     };
     let name = model_name(&dir);
     let meta = serve::fantasy::metadata(&name, &opts, &limits);
-    let engine = serve::Engine::start(
-        move || serve::FantasyPolicy::load(&dir, opts),
-        limits,
-    )?;
+    let engine = serve::Engine::start(move || serve::FantasyPolicy::load(&dir, opts), limits)?;
     Ok((engine, meta))
 }
 
