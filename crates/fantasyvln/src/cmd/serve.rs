@@ -111,6 +111,7 @@ fn start(p: &PolicyArgs) -> anyhow::Result<(serve::Engine, serde_json::Value)> {
 fn model_name(dir: &Path) -> String {
     let parts: Vec<String> = dir
         .components()
+        .filter(|c| matches!(c, std::path::Component::Normal(_)))
         .rev()
         .take(3)
         .map(|c| c.as_os_str().to_string_lossy().into_owned())
