@@ -451,10 +451,10 @@ impl Engine {
     pub async fn stats(&self) -> Option<Stats> {
         let (reply, rx) = tokio::sync::oneshot::channel();
         let tx = self.tx.clone();
-        tokio::task::spawn_blocking(move || tx.send(Job::Stats(reply)))
+        tokio::task::spawn_blocking(move || tx.send(Job::Stats(reply)).is_ok())
             .await
             .ok()?
-            .ok()?;
+            .then_some(())?;
         rx.await.ok()
     }
 }
