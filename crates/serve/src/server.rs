@@ -37,6 +37,8 @@ struct App {
     cfg: ServerConfig,
     shutdown: watch::Receiver<bool>,
     connections: AtomicU64,
+    /// WebSockets open now (shutdown waits for them to send their close frame).
+    open: AtomicU64,
 }
 
 fn json_to_msgpack(v: &serde_json::Value) -> Value {
@@ -163,6 +165,12 @@ async fn ws_entry(State(app): State<Arc<App>>, req: Request<Body>) -> Response {
 }
 
 async fn connection(app: Arc<App>, mut socket: WebSocket) {
+    app.open.fetch_add(1, Ordering::SeqCst);
+    connection_loop(&app, &mut socket).await;
+    app.open.fetch_sub(1, Ordering::SeqCst);
+}
+
+async fn connection_loop(app: &Arc<App>, socket: &mut WebSocket) {
     let n = app.connections.fetch_add(1, Ordering::Relaxed) + 1;
     let own = format!("ws{n}");
     let meta = pack(&json_to_msgpack(&app.cfg.metadata));
@@ -338,14 +346,23 @@ pub fn spawn(addr: &str, engine: Engine, cfg: ServerConfig) -> Result<Running> {
                     cfg,
                     shutdown: stop_rx.clone(),
                     connections: AtomicU64::new(0),
+                    open: AtomicU64::new(0),
                 });
                 let mut rx = stop_rx;
-                axum::serve(listener, router(app))
+                let r = axum::serve(listener, router(app.clone()))
                     .with_graceful_shutdown(async move {
                         let _ = rx.wait_for(|v| *v).await;
                     })
                     .await
-                    .context("serving")
+                    .context("serving");
+                // Upgraded connections are not hyper's to wait for: give them time to close.
+                let t0 = std::time::Instant::now();
+                while app.open.load(Ordering::SeqCst) > 0
+                    && t0.elapsed() < std::time::Duration::from_secs(5)
+                {
+                    tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+                }
+                r
             })
         })?;
     Ok(Running {

@@ -255,7 +255,17 @@ fn act(addr: SocketAddr, body: &serde_json::Value, key: Option<&str>) -> (u16, s
     if let Some(k) = key {
         req = req.header("authorization", &format!("Api-Key {k}"));
     }
-    let mut resp = req.send_json(body).unwrap();
+    let mut resp = match req.send_json(body) {
+        Ok(r) => r,
+        // The server answered 413 and closed before the client finished sending the body.
+        Err(ureq::Error::Io(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => {
+            return (
+                413,
+                serde_json::json!({"error": "too_large", "message": "closed while sending"}),
+            )
+        }
+        Err(e) => panic!("{e}"),
+    };
     let status = resp.status().as_u16();
     let v: serde_json::Value = resp.body_mut().read_json().unwrap();
     (status, v)
