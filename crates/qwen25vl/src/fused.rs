@@ -483,6 +483,72 @@ pub fn swiglu(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
 }
 
 // ---------------------------------------------------------------------------------------------
+// Log-softmax
+
+/// `y = x - log(sum(exp(x)))` over the last dimension (the cross-entropy's first step over the
+/// vocabulary: one node instead of five vocabulary-sized ones).
+#[derive(Debug, Clone, Copy)]
+struct LogSoftmaxOp;
+
+impl CustomOp1 for LogSoftmaxOp {
+    fn name(&self) -> &'static str {
+        "fused-log-softmax"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s, l, "log_softmax input")?;
+        let n = l.dims().last().copied().unwrap_or(1).max(1);
+        let mut y = x.to_vec();
+        let rows = (ELEMS_PER_TASK / n).max(1);
+        y.par_chunks_mut(n * rows).for_each(|chunk| {
+            let mut e = vec![0f32; n];
+            for row in chunk.chunks_mut(n) {
+                let m = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                if m == f32::NEG_INFINITY {
+                    // Every entry -inf: as the composition, NaN.
+                    row.fill(f32::NAN);
+                    continue;
+                }
+                for (o, &v) in e.iter_mut().zip(row.iter()) {
+                    *o = v - m;
+                }
+                exp_in_place(&mut e);
+                let lse = m + e.iter().sum::<f32>().ln();
+                row.iter_mut().for_each(|v| *v -= lse);
+            }
+        });
+        Ok((CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let n = res.dims().last().copied().unwrap_or(1).max(1);
+        // dx = g - softmax(x) * sum(g), softmax(x) = exp(y).
+        let dx = with_f32s([res, g], "log_softmax backward", |[y, gs]| {
+            let mut dx = y.to_vec();
+            let rows = (ELEMS_PER_TASK / n).max(1);
+            dx.par_chunks_mut(n * rows)
+                .zip(gs.par_chunks(n * rows))
+                .for_each(|(dc, gc)| {
+                    exp_in_place(dc);
+                    for (dr, gr) in dc.chunks_mut(n).zip(gc.chunks(n)) {
+                        let sum: f32 = gr.iter().sum();
+                        for (d, &gg) in dr.iter_mut().zip(gr) {
+                            *d = gg - *d * sum;
+                        }
+                    }
+                });
+            dx
+        })?;
+        Ok(Some(out_tensor(dx, res.dims(), res)?))
+    }
+}
+
+/// Log-softmax over the last dimension as one fused node (with its backward).
+pub fn log_softmax(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(LogSoftmaxOp)
+}
+
+// ---------------------------------------------------------------------------------------------
 // Heads: split (with the rotary embedding) and merge
 
 /// Splits `x` `(B, L, H * D)` (a projection's output) into heads `(B, H, L, D)`, rotating each
@@ -849,6 +915,23 @@ mod tests {
             &|t| rope_heads(&t[0], h, &cos, &sin),
             &|t| rope_heads_composed(&t[0], h, &cos, &sin),
             1e-5,
+        );
+        // Log-softmax rows wider than one task, with an entry whose exp underflows.
+        let mut x: Vec<f32> = randn(&[5, 4001], 16)
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        x[7] = -1e30;
+        compare(
+            &[(Tensor::from_vec(x, (5, 4001), &Device::Cpu).unwrap() * 3.0).unwrap()],
+            &|t| log_softmax(&t[0]),
+            &|t| {
+                let m = t[0].max_keepdim(D::Minus1)?.detach();
+                let sh = t[0].broadcast_sub(&m)?;
+                sh.broadcast_sub(&sh.exp()?.sum_keepdim(D::Minus1)?.log()?)
+            },
+            1e-4,
         );
         compare(
             &[randn(&[b, l, h * d], 14)],

@@ -4,6 +4,7 @@
 //! backlog).
 
 use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -142,7 +143,14 @@ pub struct Stats {
 pub struct Engine {
     tx: SyncSender<Job>,
     limits: Arc<Limits>,
+    /// Step requests queued for the worker (not yet taken): what `max_in_flight` bounds.
+    /// Counted apart from the channel, whose session drops and stats requests must never make
+    /// a step look busy.
+    waiting: Arc<AtomicUsize>,
 }
+
+/// Channel room for control jobs (session drops, stats) beside the queued steps.
+const CONTROL_SLOTS: usize = 64;
 
 struct Entry<S> {
     session: S,
@@ -305,7 +313,7 @@ impl<P: Policy> Worker<P> {
         })
     }
 
-    fn run(mut self, rx: Receiver<Job>) {
+    fn run(mut self, rx: Receiver<Job>, waiting: Arc<AtomicUsize>) {
         loop {
             let job = match rx.recv_timeout(Duration::from_millis(500)) {
                 Ok(j) => j,
@@ -322,6 +330,7 @@ impl<P: Policy> Worker<P> {
                     enqueued,
                     reply,
                 } => {
+                    waiting.fetch_sub(1, Ordering::SeqCst);
                     let queue_ms = enqueued.elapsed().as_secs_f64() * 1e3;
                     let r = self.step(req, default_session).map(|mut r| {
                         r.queue_ms = queue_ms;
@@ -354,7 +363,9 @@ impl Engine {
         F: FnOnce() -> Result<P> + Send + 'static,
     {
         let limits = Arc::new(limits);
-        let (tx, rx) = sync_channel::<Job>(limits.max_in_flight.max(1));
+        let (tx, rx) = sync_channel::<Job>(limits.max_in_flight.max(1) + CONTROL_SLOTS);
+        let waiting = Arc::new(AtomicUsize::new(0));
+        let w = waiting.clone();
         let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<()>>();
         let l = limits.clone();
         std::thread::Builder::new()
@@ -383,12 +394,16 @@ impl Engine {
                     salt,
                     stats: Stats::default(),
                 }
-                .run(rx)
+                .run(rx, w)
             })?;
         ready_rx
             .recv()
             .map_err(|_| anyhow::anyhow!("the policy thread ended while loading"))??;
-        Ok(Engine { tx, limits })
+        Ok(Engine {
+            tx,
+            limits,
+            waiting,
+        })
     }
 
     /// The limits the engine was started with.
@@ -409,24 +424,33 @@ impl Engine {
             enqueued: Instant::now(),
             reply,
         };
+        let busy = || {
+            ServeError::new(
+                503,
+                "busy",
+                format!(
+                    "{} requests are already waiting for the policy; retry later",
+                    self.limits.max_in_flight
+                ),
+            )
+        };
+        if self.waiting.fetch_add(1, Ordering::SeqCst) >= self.limits.max_in_flight.max(1) {
+            self.waiting.fetch_sub(1, Ordering::SeqCst);
+            return Err(busy());
+        }
         match self.tx.try_send(job) {
             Ok(()) => {}
             Err(TrySendError::Full(_)) => {
-                return Err(ServeError::new(
-                    503,
-                    "busy",
-                    format!(
-                        "{} requests are already waiting for the policy; retry later",
-                        self.limits.max_in_flight
-                    ),
-                ))
+                self.waiting.fetch_sub(1, Ordering::SeqCst);
+                return Err(busy());
             }
             Err(TrySendError::Disconnected(_)) => {
+                self.waiting.fetch_sub(1, Ordering::SeqCst);
                 return Err(ServeError::new(
                     503,
                     "shutting_down",
                     "the policy has stopped",
-                ))
+                ));
             }
         }
         rx.await.unwrap_or_else(|_| {

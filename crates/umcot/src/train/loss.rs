@@ -1,8 +1,9 @@
 //! The losses of cross-mode aligned training, as pure functions of logits.
 //!
 //! Conventions: `logits` is `[B, T, V]` where position `t` predicts `targets[b, t]` (the caller
-//! has already shifted by one); masks are `[B, T]` f32 with 1 where a position counts. Every op is
-//! a differentiable composition (no fused softmax), so gradients reach the trainable parameters.
+//! has already shifted by one); masks are `[B, T]` f32 with 1 where a position counts. Every op
+//! has a backward (the log-softmax is a fused node with one on CPU f32), so gradients reach the
+//! trainable parameters.
 
 use anyhow::{ensure, Result};
 use candle_core::{DType, Tensor, D};
@@ -29,8 +30,13 @@ impl MaskedCe {
     }
 }
 
-/// Differentiable log-softmax over the last dimension (max-shifted for stability).
+/// Differentiable log-softmax over the last dimension (max-shifted for stability): one fused
+/// node on CPU f32 ([`qwen25vl::fused::log_softmax`]; the vocabulary-wide composition was the
+/// largest allocation of a CoT step), candle ops elsewhere.
 pub fn log_softmax(xs: &Tensor) -> Result<Tensor> {
+    if qwen25vl::fused::enabled(xs) {
+        return Ok(qwen25vl::fused::log_softmax(xs)?);
+    }
     let max = xs.max_keepdim(D::Minus1)?.detach();
     let shifted = xs.broadcast_sub(&max)?;
     let lse = shifted.exp()?.sum_keepdim(D::Minus1)?.log()?;
