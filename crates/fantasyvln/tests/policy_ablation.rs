@@ -26,22 +26,25 @@ fn policy_bench_names_bad_inputs() {
 }
 
 #[test]
-fn ablation_refuses_an_unknown_variant_before_generating_data() {
+fn ablation_refuses_an_unknown_table_before_generating_data() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("abl");
-    let err = common::run_err(&[
-        "ablation",
-        "--out",
-        out.to_str().unwrap(),
-        "--only",
-        "paper,best",
-    ]);
-    assert!(err.contains("\"best\""), "{err}");
-    assert!(
-        !out.exists(),
-        "the ablation wrote {} before failing",
-        out.display()
-    );
+    let o = out.to_str().unwrap();
+    for (flag, value, needle) in [
+        ("--tables", "3,best", "\"best\""),
+        ("--var-k", "2,11", "--var-k 11"),
+        ("--seeds", "1,1", "repeats"),
+        ("--budget", "equal-time", "equal-time"),
+    ] {
+        let arg = format!("{flag}={value}");
+        let err = common::run_err(&["ablation", "--out", o, &arg]);
+        assert!(err.contains(needle), "{flag} {value}: {err}");
+        assert!(
+            !out.exists(),
+            "{flag} {value}: the ablation wrote {} before failing",
+            out.display()
+        );
+    }
 }
 
 #[test]

@@ -2,6 +2,7 @@
 //! process exit code (0 success; checks return 1 on FAIL) or an error.
 
 pub mod ablation;
+pub mod ablation_stats;
 pub mod eval;
 pub mod flags;
 pub mod metrics;
