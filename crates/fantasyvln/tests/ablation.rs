@@ -88,7 +88,12 @@ fn a_killed_and_interrupted_ablation_resumes_to_the_same_tables() {
     // A kill -9 once the first run has a checkpoint (or wherever the process got to).
     let b = dir.path().join("b");
     let args = tiny(&b, &plan);
-    let mut child = common::bin().args(&args[..]).spawn().unwrap();
+    let mut child = common::bin()
+        .args(&args[..])
+        .stderr(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
     let first = b.join("runs/paper/seed-0/checkpoints");
     let t0 = Instant::now();
     while !first.exists() && t0.elapsed() < Duration::from_secs(300) {

@@ -427,8 +427,7 @@ fn ensure_trained(
         "align_kl_last10": tail_mean(&kl, 10),
         "train_seconds": secs,
     });
-    durable::write_atomic(&marker, serde_json::to_string_pretty(&done)?.as_bytes())?;
-    Ok(Some(done))
+    Ok(Some(write_json(&marker, &done)?))
 }
 
 /// Where an evaluation writes: its results file and, once complete, its summary.
@@ -463,8 +462,15 @@ fn ensure_eval(
         "episodes": episodes.len(),
         "subtasks": counts,
     });
-    durable::write_atomic(summary, serde_json::to_string_pretty(&v)?.as_bytes())?;
-    Ok(v)
+    write_json(summary, &v)
+}
+
+/// Writes `v` to `path` atomically and returns it as read back, so that a fresh result and one
+/// reused by a later run are the same numbers (a JSON float may not parse back to its last bit).
+fn write_json(path: &Path, v: &Value) -> anyhow::Result<Value> {
+    let text = serde_json::to_string_pretty(v)?;
+    durable::write_atomic(path, text.as_bytes())?;
+    Ok(serde_json::from_str(&text)?)
 }
 
 /// The file stem of an evaluation: variant, seed, decoding, episodes.
@@ -792,7 +798,10 @@ fn header(
     baselines: &str,
 ) -> String {
     let k = args.cot_every;
-    let b = 8;
+    // The batch every variant trains with (the quickstart's).
+    let b = quickstart_config(Path::new(""), Path::new(""), 1, Alignment::Paper, None)
+        .train
+        .batch_size;
     let every = if k == 1 {
         "on every iteration".to_string()
     } else {
@@ -818,7 +827,7 @@ fn header(
     format!(
         "# fantasyvln ablation\n\n\
          Dataset: {} houses x {} tasks (preset {}, seed {}), {} training trajectories prepared; {n_full} test episodes. \
-         Training: the tiny preset, batch 8, lr 2e-3, seeds {:?} (train and model seed).\n\n\
+         Training: the tiny preset (the quickstart's settings), seeds {:?} (train and model seed).\n\n\
          Budget: {budget}.\n\n\
          Intervals: per row, mean ± sample std over seeds and the 95% {interval_kind}; \
          `pooled` is the ISR of every seed's episodes together with its 95% bootstrap over those episodes \
