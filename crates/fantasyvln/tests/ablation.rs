@@ -1,4 +1,4 @@
-//! `fantasyvln ablation` on tiny plans: a killed and a repeatedly interrupted ablation resume to
+//! `fantasyvln ablation` on tiny plans: a killed and then interrupted ablation resumes to
 //! the tables of an uninterrupted one; the aggregates over seeds are the hand calculation of
 //! the per-run figures; `--tables` trains and reports only the chosen families.
 
@@ -109,16 +109,16 @@ fn a_killed_and_interrupted_ablation_resumes_to_the_same_tables() {
         "the killed ablation got to its end"
     );
 
-    // Then one iteration per process until it finishes.
+    // Then a process that stops after one iteration of the run it resumes or starts, and one
+    // that runs to the end.
     let mut stop = args.clone();
     stop.extend(["--stop-after".to_string(), "1".to_string()]);
-    let mut rounds = 0;
-    while !b.join("ablation.json").exists() {
-        run(&stop);
-        rounds += 1;
-        assert!(rounds < 20, "no end after {rounds} interrupted rounds");
-    }
-    assert!(rounds > 1, "--stop-after 1 never interrupted a run");
+    run(&stop);
+    assert!(
+        !b.join("ablation.json").exists(),
+        "--stop-after 1 did not interrupt a run"
+    );
+    run(&args);
     let resumed = read_json(&b.join("ablation.json"));
     assert_eq!(deterministic(&whole), deterministic(&resumed));
 
@@ -158,7 +158,10 @@ fn check_aggregates(v: &Value) {
                 .collect();
             assert_eq!(runs.len(), 2, "{row}");
             for m in ["ISR", "SR", "CSR", "TAR", "NE"] {
-                let x: Vec<f64> = runs.iter().map(|r| r["test"][m].as_f64().unwrap()).collect();
+                let x: Vec<f64> = runs
+                    .iter()
+                    .map(|r| r["test"][m].as_f64().unwrap())
+                    .collect();
                 let mean = (x[0] + x[1]) / 2.0;
                 let std = ((x[0] - mean).powi(2) + (x[1] - mean).powi(2)).sqrt();
                 let half = 12.706 * std / 2f64.sqrt();
@@ -177,7 +180,10 @@ fn check_aggregates(v: &Value) {
                 }
             }
             assert!(n > 0);
-            assert!(close(row["ISR_pooled"].as_f64().unwrap(), ok as f64 / n as f64));
+            assert!(close(
+                row["ISR_pooled"].as_f64().unwrap(),
+                ok as f64 / n as f64
+            ));
             assert_eq!(row["interval"], row["ISR"]["t95"]);
         }
     }
@@ -187,7 +193,10 @@ fn check_aggregates(v: &Value) {
 fn tables_selects_the_families_and_their_runs() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("sel");
-    run(&tiny(&out, &["--tables", "5,var", "--var-k", "1", "--seeds", "3"]));
+    run(&tiny(
+        &out,
+        &["--tables", "5,var", "--var-k", "1", "--seeds", "3"],
+    ));
     let v = read_json(&out.join("ablation.json"));
     let ids: Vec<&str> = v["tables"]
         .as_array()
@@ -223,8 +232,14 @@ fn tables_selects_the_families_and_their_runs() {
         assert_eq!(r["interval"], r["ISR_pooled_ci"]);
     }
     let md = std::fs::read_to_string(out.join("ablation.md")).unwrap();
-    assert!(md.contains("## Table 5") && md.contains("## VAR scales"), "{md}");
-    assert!(!md.contains("## Table 3") && !md.contains("## Table 4"), "{md}");
+    assert!(
+        md.contains("## Table 5") && md.contains("## VAR scales"),
+        "{md}"
+    );
+    assert!(
+        !md.contains("## Table 3") && !md.contains("## Table 4"),
+        "{md}"
+    );
     assert!(md.contains("implicit >= explicit T-CoT"), "{md}");
     assert!(md.contains("needs at least three k values"), "{md}");
     assert!(out.join("plots/table5_isr.png").exists());

@@ -190,7 +190,10 @@ fn plan(tables: &[String], var_k: &[usize]) -> (Vec<Variant>, Vec<TableSpec>) {
     use Mode::*;
     let mut out = Vec::new();
     let p = paper();
-    for id in TABLE_IDS.iter().filter(|id| tables.iter().any(|t| t == *id)) {
+    for id in TABLE_IDS
+        .iter()
+        .filter(|id| tables.iter().any(|t| t == *id))
+    {
         let (title, rows) = match *id {
             "3" => {
                 let n = variant(
@@ -382,8 +385,8 @@ fn ensure_trained(
     let marker = cfg.train.out.join("train_done.json");
     let config = serde_json::to_value(cfg)?;
     if let Ok(text) = std::fs::read_to_string(&marker) {
-        let done: Value = serde_json::from_str(&text)
-            .with_context(|| format!("parsing {}", marker.display()))?;
+        let done: Value =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", marker.display()))?;
         if done["config"] == config {
             return Ok(Some(done));
         }
@@ -586,7 +589,10 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             summary: &summary,
         };
         let e = ensure_eval(&data, &episodes, name, &policy, args.seed, at, &|| {
-            say(format!("evaluating {name} on {} test episodes", episodes.len()))
+            say(format!(
+                "evaluating {name} on {} test episodes",
+                episodes.len()
+            ))
         })?;
         let m: lhvln::BucketMetrics = serde_json::from_value(e["test"].clone())?;
         table.push((name.to_string(), m, e["APS"].as_f64().unwrap_or(f64::NAN)));
@@ -629,7 +635,10 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
                     decode.name()
                 );
                 let res = cfg.train.out.join(format!("results_{stem}.jsonl"));
-                let summary = cfg.train.out.join(format!("eval_{}_{n}ep.json", decode.name()));
+                let summary = cfg
+                    .train
+                    .out
+                    .join(format!("eval_{}_{n}ep.json", decode.name()));
                 let policy = Policy {
                     model_dir: &model_dir,
                     options: PolicyOptions {
@@ -642,12 +651,19 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
                     results: &res,
                     summary: &summary,
                 };
-                let e = ensure_eval(&data, &episodes[..n], "fantasyvln", &policy, args.seed, at, &|| {
-                    say(what.clone())
-                })?;
+                let e = ensure_eval(
+                    &data,
+                    &episodes[..n],
+                    "fantasyvln",
+                    &policy,
+                    args.seed,
+                    at,
+                    &|| say(what.clone()),
+                )?;
                 if seed == seeds[0] {
                     results.push(res.clone());
-                    report_summary.push(json!({"variant": stem, "test": e["test"], "APS": e["APS"]}));
+                    report_summary
+                        .push(json!({"variant": stem, "test": e["test"], "APS": e["APS"]}));
                 }
                 runs.push(json!({
                     "variant": v.name,
@@ -686,7 +702,14 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         "bootstrap over test episodes (one seed: no seed interval)"
     };
     let mut out_tables = Vec::new();
-    let mut md = header(&args, &seeds, n_full, n_cot, interval_kind, &metric_table(&table));
+    let mut md = header(
+        &args,
+        &seeds,
+        n_full,
+        n_cot,
+        interval_kind,
+        &metric_table(&table),
+    );
     let plots = args.out.join("plots");
     std::fs::create_dir_all(&plots).with_context(|| format!("creating {}", plots.display()))?;
     for t in &tables {
@@ -735,6 +758,11 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         }
         let verdicts = verdicts(&t.id, &rows);
         md.push_str(&table_md(t, &rows, &verdicts, interval_kind));
+        if t.rows.iter().any(|r| r.cot_subset) && n_cot < n_full {
+            md.push_str(&format!(
+                "\nEvery row of this table, the implicit one too, is evaluated on the first {n_cot} of the {n_full} test episodes only (`--cot-episodes`): explicit CoT decoding is slow.\n"
+            ));
+        }
         let png = plots.join(format!("table{}_isr.png", t.id));
         write_plot(t, &rows, interval_kind, &png)?;
         md.push_str(&format!(
@@ -934,7 +962,8 @@ fn verdicts(id: &str, rows: &[Value]) -> Vec<String> {
     let mut out = Vec::new();
     match id {
         "3" => {
-            if let (Some(a), Some(b)) = (find("paper", "non_cot"), find("non_cot_only", "non_cot")) {
+            if let (Some(a), Some(b)) = (find("paper", "non_cot"), find("non_cot_only", "non_cot"))
+            {
                 out.push(cmp("all modes > non-CoT only", a, b, true));
             }
         }
@@ -956,7 +985,11 @@ fn verdicts(id: &str, rows: &[Value]) -> Vec<String> {
         _ => {
             let ks: Vec<&Value> = rows
                 .iter()
-                .filter(|r| r["variant"].as_str().is_some_and(|v| v.starts_with("var1-")))
+                .filter(|r| {
+                    r["variant"]
+                        .as_str()
+                        .is_some_and(|v| v.starts_with("var1-"))
+                })
                 .collect();
             if ks.len() < 3 {
                 out.push(format!(
@@ -1003,10 +1036,7 @@ fn verdicts(id: &str, rows: &[Value]) -> Vec<String> {
                         )
                     })
                     .collect();
-                out.push(format!(
-                    "Paper's ordering, ISR: {line}; {}",
-                    all.join(", ")
-                ));
+                out.push(format!("Paper's ordering, ISR: {line}; {}", all.join(", ")));
             }
         }
     }
@@ -1022,7 +1052,10 @@ fn write_plot(
     path: &Path,
 ) -> anyhow::Result<()> {
     let mut chart = plot::Chart::new(
-        format!("{}: ISR, mean and 95% interval", t.title.split(':').next().unwrap_or("")),
+        format!(
+            "{}: ISR, mean and 95% interval",
+            t.title.split(':').next().unwrap_or("")
+        ),
         format!("row ({interval_kind})"),
         "ISR (%)",
     );
@@ -1032,13 +1065,7 @@ fn write_plot(
         let (m, lo, hi) = (100.0 * m, 100.0 * lo, 100.0 * hi);
         chart = chart.with_series(plot::Series::new(
             format!("{} {} ({:.1})", i + 1, r["label"].as_str().unwrap_or(""), m),
-            vec![
-                (x, lo),
-                (x, hi),
-                (x, m),
-                (x - 0.15, m),
-                (x + 0.15, m),
-            ],
+            vec![(x, lo), (x, hi), (x, m), (x - 0.15, m), (x + 0.15, m)],
         ));
     }
     plot::save_png(&chart, 900, 480, path)
