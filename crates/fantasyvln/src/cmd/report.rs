@@ -73,6 +73,11 @@ impl Imagination for VarImagination {
             per_scale.push(tokens[at..end].to_vec());
             at = end;
         }
+        anyhow::ensure!(
+            at == tokens.len() && at > 0,
+            "{} tokens: VAR's schedule holds 1 to {at} tokens",
+            tokens.len()
+        );
         let k = per_scale.len();
         let mut imgs = self.vae.decode_tokens(&[per_scale], k)?;
         imgs.pop().context("the decoder returned no image")
