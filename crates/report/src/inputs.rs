@@ -66,7 +66,8 @@ impl ResultsSet {
     }
 }
 
-/// Gives every set a label: its agent, or `agent (file)` when two sets share an agent.
+/// Gives every set a label: its agent, or `agent (file)` when two sets share an agent or the
+/// file's short name says more than the agent (`results_paper.jsonl` of `fantasyvln-non_cot`).
 pub fn label_sets(sets: &mut [ResultsSet]) {
     let agents: Vec<String> = sets
         .iter()
@@ -74,7 +75,7 @@ pub fn label_sets(sets: &mut [ResultsSet]) {
         .collect();
     for (i, s) in sets.iter_mut().enumerate() {
         let repeated = agents.iter().filter(|a| **a == agents[i]).count() > 1;
-        s.label = if repeated {
+        s.label = if repeated || !agents[i].contains(&s.short_name()) {
             format!("{} ({})", agents[i], s.short_name())
         } else {
             agents[i].clone()
