@@ -17,7 +17,6 @@ use lhvln::format::{
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use serde::Serialize;
 
 use crate::catalog::fnv1a;
 use crate::house::Preset;
@@ -26,130 +25,11 @@ use crate::scene::{SimParams, GENERATOR};
 use crate::taskgen::{self, GenTask};
 use crate::world::World;
 
-/// Schema tag of [`TaskMeta`].
-pub const META_SCHEMA: &str = "fantasyvln_meta/1";
-
-/// `success/trial_1/fantasyvln_meta.json`: what the real data lacks, for the template annotator.
-///
-/// ```text
-/// { "schema": "fantasyvln_meta/1", "scene": "00012-...", "robot": "spot", "size": 366,
-///   "rooms":   [ {"region": "0", "name": "Living room"}, ... ],            // every region
-///   "objects": [ {"id": 3, "category": "towel", "region": "2",
-///                 "center": [x, y, z], "height": 0.2}, ... ],              // every object
-///   "steps": [                                                             // one per step folder, in order
-///     { "folder": "-1_stop_for_towel", "stage": 0, "region": "4", "room": "Hall",
-///       "distance": 7.31,                                                  // geodesic m to the stage target
-///       "views": { "left":  {"rooms":   [{"region": "4", "name": "Hall", "pixels": 51234}],
-///                            "objects": [{"id": 3, "category": "towel", "region": "2",
-///                                         "pixels": 812, "distance": 2.41}]},
-///                  "front": {...}, "right": {...} } } ] }
-/// ```
-/// Objects and rooms are listed per view when they cover at least `max(20, size^2/2000)` pixels,
-/// most pixels first; `distance` of an object is the nearest depth at which it is seen (m).
-#[derive(Debug, Clone, Serialize)]
-pub struct TaskMeta {
-    /// [`META_SCHEMA`].
-    pub schema: &'static str,
-    /// Scene id.
-    pub scene: String,
-    /// `spot` or `stretch`.
-    pub robot: lhvln::Robot,
-    /// View size (pixels).
-    pub size: u32,
-    /// Every region of the house.
-    pub rooms: Vec<RoomMeta>,
-    /// Every object of the house.
-    pub objects: Vec<ObjectMeta>,
-    /// One entry per step folder, in folder order.
-    pub steps: Vec<StepMeta>,
-}
-
-/// A region of the house.
-#[derive(Debug, Clone, Serialize)]
-pub struct RoomMeta {
-    /// Region id string.
-    pub region: String,
-    /// Room label.
-    pub name: String,
-}
-
-/// An object of the house.
-#[derive(Debug, Clone, Serialize)]
-pub struct ObjectMeta {
-    /// Object index.
-    pub id: usize,
-    /// Category.
-    pub category: String,
-    /// Region id string.
-    pub region: String,
-    /// Footprint centre `[x, y, z]` (y = bottom height).
-    pub center: [f64; 3],
-    /// Vertical extent (m).
-    pub height: f64,
-}
-
-/// One step folder's metadata.
-#[derive(Debug, Clone, Serialize)]
-pub struct StepMeta {
-    /// Folder name.
-    pub folder: String,
-    /// Subtask index.
-    pub stage: usize,
-    /// Region id the agent stands in.
-    pub region: Option<String>,
-    /// Its room label.
-    pub room: Option<String>,
-    /// Geodesic distance (m) to the stage's target.
-    pub distance: f64,
-    /// What each view shows.
-    pub views: ViewsMeta,
-}
-
-/// Per-view visibility.
-#[derive(Debug, Clone, Serialize)]
-pub struct ViewsMeta {
-    /// `left.png`.
-    pub left: ViewMeta,
-    /// `front.png`.
-    pub front: ViewMeta,
-    /// `right.png`.
-    pub right: ViewMeta,
-}
-
-/// What one view shows.
-#[derive(Debug, Clone, Serialize)]
-pub struct ViewMeta {
-    /// Rooms (walls and floor), most pixels first.
-    pub rooms: Vec<RoomVis>,
-    /// Objects, most pixels first.
-    pub objects: Vec<ObjectVis>,
-}
-
-/// A room seen in a view.
-#[derive(Debug, Clone, Serialize)]
-pub struct RoomVis {
-    /// Region id.
-    pub region: String,
-    /// Room label.
-    pub name: String,
-    /// Pixels covered.
-    pub pixels: u32,
-}
-
-/// An object seen in a view.
-#[derive(Debug, Clone, Serialize)]
-pub struct ObjectVis {
-    /// Object index.
-    pub id: usize,
-    /// Category.
-    pub category: String,
-    /// Region id.
-    pub region: String,
-    /// Pixels covered.
-    pub pixels: u32,
-    /// Nearest depth (m) at which it is seen.
-    pub distance: f64,
-}
+/// The side file's types are the benchmark format's ([`lhvln::format::meta`]): one definition
+/// for this writer and the method's reader.
+pub use lhvln::format::meta::{
+    ObjectMeta, ObjectVis, RoomMeta, RoomVis, StepMeta, TaskMeta, ViewMeta, ViewsMeta, META_SCHEMA,
+};
 
 fn round3(v: f64) -> f64 {
     (v * 1000.0).round() / 1000.0
@@ -412,7 +292,7 @@ fn write_task(
         });
     }
     let meta = TaskMeta {
-        schema: META_SCHEMA,
+        schema: META_SCHEMA.into(),
         scene: t.config.scene.clone(),
         robot: t.config.robot,
         size: params.size,

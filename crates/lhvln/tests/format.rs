@@ -211,7 +211,16 @@ fn writer_round_trips_and_is_deterministic() {
         for f in step_folders_for(&rec) {
             write_step(&dir, &f, &views).unwrap();
         }
-        write_meta(&dir, &serde_json::json!({"visible": []})).unwrap();
+        let meta = TaskMeta {
+            schema: META_SCHEMA.into(),
+            scene: t.config.scene.clone(),
+            robot: Robot::Stretch,
+            size: 3,
+            rooms: vec![],
+            objects: vec![],
+            steps: vec![],
+        };
+        write_meta(&dir, &meta).unwrap();
         let st = StepTask {
             trajectory_path: format!("{}/success/trial_1", t.rel_dir),
             start: 3,
@@ -241,6 +250,8 @@ fn writer_round_trips_and_is_deterministic() {
     let b = tempfile::tempdir().unwrap();
     write(a.path());
     write(b.path());
+    let meta_path = trial_dir(&a.path().join(&t.rel_dir)).join(META_FILE);
+    assert_eq!(TaskMeta::read(&meta_path).unwrap().scene, t.config.scene);
     let ds2 = Dataset::open(a.path()).unwrap();
     let t2 = ds2.lh_tasks(Split::All).unwrap().remove(0);
     assert_eq!(t2.config, t.config);

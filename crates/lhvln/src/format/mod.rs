@@ -4,12 +4,14 @@
 pub mod dataset;
 pub mod episode_task;
 pub mod io;
+pub mod meta;
 pub mod names;
 pub mod task;
 pub mod writer;
 
 pub use dataset::{scene_number, Dataset, Split, StepTaskEntry, TaskEntry, TrajStep};
 pub use episode_task::{segments, EpisodeEntry, EpisodeFile, LhTask, Segment, StepTask};
+pub use meta::{TaskMeta, META_SCHEMA};
 pub use names::{
     format_move_to, format_region_label, instruction_dir_name, parse_move_to, parse_region_label,
     sort_step_folders, step_task_file_name, StepFolder,

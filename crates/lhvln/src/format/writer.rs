@@ -4,7 +4,6 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
-use serde::Serialize;
 
 use super::episode_task::{EpisodeFile, StepTask};
 use super::io::{write_json, write_json_gz, write_views};
@@ -79,7 +78,7 @@ pub fn write_step(task_dir: &Path, folder: &StepFolder, views: &Views) -> anyhow
 }
 
 /// Writes the simulator's side file `success/trial_1/fantasyvln_meta.json`.
-pub fn write_meta<T: Serialize + ?Sized>(task_dir: &Path, meta: &T) -> anyhow::Result<()> {
+pub fn write_meta(task_dir: &Path, meta: &super::meta::TaskMeta) -> anyhow::Result<()> {
     write_json(&trial_dir(task_dir).join(META_FILE), meta)
 }
 

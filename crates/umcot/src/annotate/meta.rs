@@ -2,22 +2,14 @@
 //! embedded simulator; the real benchmark has none): per state, the current room and what each
 //! view shows. The template annotator reads it.
 //!
-//! Accepted layout (the simulator's `fantasyvln_meta/1`, read leniently so small schema changes
-//! of the writer do not break it):
-//! `{"rooms"?: [{"region": str, "name": str}], "steps": [STEP, ...]}` with one entry per state in
-//! step folder order, or `{"steps": {"<folder name>": STEP, ...}}`; a STEP is
-//! `{"folder"?: str, "room"?: str, "region"?: str, "distance"?: float,
-//!   "views"?: {"left"|"front"|"right": VIEW}}` where VIEW is `{"objects": [OBJ, ...], "rooms"?: ...}`
-//! or directly `[OBJ, ...]`, and OBJ is a category name or
-//! `{"category"|"name": str, "region"?: str, "room"?: str, "distance"?: float}`. An object's
-//! room is resolved from its region through the top-level `rooms` list when not given.
+//! The file is [`lhvln::format::TaskMeta`], the one definition the simulator writes through; a
+//! file that does not match it (a renamed or unknown field, another schema) is an error.
 
 use std::collections::HashMap;
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
-use serde_json::Value;
-
+use anyhow::{bail, Result};
+use lhvln::format::meta::{TaskMeta, ViewMeta};
 /// One object visible in a view.
 #[derive(Debug, Clone, PartialEq)]
 pub struct VisibleObject {
@@ -51,113 +43,57 @@ pub struct TrajectoryMeta {
     pub steps: HashMap<String, StepMeta>,
 }
 
-fn str_field(v: &Value, keys: &[&str]) -> Option<String> {
-    keys.iter().find_map(|k| v.get(*k)).and_then(|x| match x {
-        Value::String(s) => Some(s.clone()),
-        Value::Number(n) => Some(n.to_string()),
-        _ => None,
-    })
-}
-
-fn parse_obj(v: &Value, rooms: &HashMap<String, String>) -> Option<VisibleObject> {
-    match v {
-        Value::String(s) => Some(VisibleObject {
-            category: s.clone(),
-            region: None,
-            room: None,
-            distance: None,
-        }),
-        Value::Object(o) => {
-            let cat = o
-                .get("category")
-                .or_else(|| o.get("name"))
-                .or_else(|| o.get("object"))
-                .and_then(|c| c.as_str())?;
-            let region = str_field(v, &["region"]);
-            let room = str_field(v, &["room", "region_name"])
-                .or_else(|| region.as_ref().and_then(|r| rooms.get(r).cloned()));
-            Some(VisibleObject {
-                category: cat.to_string(),
-                region,
-                room,
-                distance: o.get("distance").and_then(|d| d.as_f64()),
-            })
-        }
-        _ => None,
-    }
-}
-
-fn parse_step(v: &Value, rooms: &HashMap<String, String>) -> StepMeta {
-    let region = str_field(v, &["region"]);
-    let mut m = StepMeta {
-        room: str_field(v, &["room", "current_room"])
-            .or_else(|| region.as_ref().and_then(|r| rooms.get(r).cloned())),
-        region,
-        distance: v.get("distance").and_then(|d| d.as_f64()),
-        ..Default::default()
-    };
-    if let Some(views) = v.get("views").or_else(|| v.get("visible")) {
-        for (i, name) in ["left", "front", "right"].iter().enumerate() {
-            let Some(view) = views.get(*name) else {
-                continue;
-            };
-            let list = view.get("objects").unwrap_or(view);
-            if let Some(list) = list.as_array() {
-                m.views[i] = list.iter().filter_map(|o| parse_obj(o, rooms)).collect();
-            }
-        }
-    }
-    m
+fn visible(view: &ViewMeta, rooms: &HashMap<&str, &str>) -> Vec<VisibleObject> {
+    view.objects
+        .iter()
+        .map(|o| VisibleObject {
+            category: o.category.clone(),
+            region: Some(o.region.clone()),
+            room: rooms.get(o.region.as_str()).map(|r| r.to_string()),
+            distance: Some(o.distance),
+        })
+        .collect()
 }
 
 impl TrajectoryMeta {
-    /// Reads the metadata file; `folders` are the trajectory's step folder names in order (used
-    /// when steps are listed by index).
+    /// Reads the metadata file of a trajectory whose step folders are `folders`.
     pub fn load(path: &Path, folders: &[String]) -> Result<TrajectoryMeta> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let v: Value =
-            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-        Self::from_value(&v, folders).with_context(|| format!("in {}", path.display()))
+        let meta = TaskMeta::read(path)?;
+        Self::from_meta(&meta, folders).map_err(|e| e.context(format!("in {}", path.display())))
     }
 
-    /// Parses the metadata from JSON (see the module doc).
-    pub fn from_value(v: &Value, folders: &[String]) -> Result<TrajectoryMeta> {
-        let steps = v.get("steps").unwrap_or(v);
-        let mut rooms = HashMap::new();
-        if let Some(list) = v.get("rooms").and_then(|r| r.as_array()) {
-            for r in list {
-                if let (Some(id), Some(name)) = (str_field(r, &["region"]), str_field(r, &["name"]))
-                {
-                    rooms.insert(id, name);
-                }
+    /// The per-folder view of a parsed file; errors naming a step whose folder is not one of
+    /// `folders`.
+    pub fn from_meta(meta: &TaskMeta, folders: &[String]) -> Result<TrajectoryMeta> {
+        let rooms: HashMap<&str, &str> = meta
+            .rooms
+            .iter()
+            .map(|r| (r.region.as_str(), r.name.as_str()))
+            .collect();
+        let mut steps = HashMap::with_capacity(meta.steps.len());
+        for (i, s) in meta.steps.iter().enumerate() {
+            if !folders.contains(&s.folder) {
+                bail!(
+                    "field \"steps\"[{i}]: folder {:?} is not a step folder of the trajectory",
+                    s.folder
+                );
             }
+            let room = s.room.clone().or_else(|| {
+                s.region
+                    .as_deref()
+                    .and_then(|r| rooms.get(r).map(|n| n.to_string()))
+            });
+            steps.insert(
+                s.folder.clone(),
+                StepMeta {
+                    room,
+                    region: s.region.clone(),
+                    distance: Some(s.distance),
+                    views: s.views.in_order().map(|v| visible(v, &rooms)),
+                },
+            );
         }
-        let mut out = HashMap::new();
-        match steps {
-            Value::Array(list) => {
-                for (i, s) in list.iter().enumerate() {
-                    let name = match s.get("folder").and_then(|f| f.as_str()) {
-                        Some(f) => f.to_string(),
-                        None => match folders.get(i) {
-                            Some(f) => f.clone(),
-                            None => bail!(
-                                "field \"steps\"[{i}]: more entries than the {} step folders",
-                                folders.len()
-                            ),
-                        },
-                    };
-                    out.insert(name, parse_step(s, &rooms));
-                }
-            }
-            Value::Object(map) => {
-                for (k, s) in map {
-                    out.insert(k.clone(), parse_step(s, &rooms));
-                }
-            }
-            _ => bail!("field \"steps\" is neither a list nor an object"),
-        }
-        Ok(TrajectoryMeta { steps: out })
+        Ok(TrajectoryMeta { steps })
     }
 
     /// Metadata of a step folder.
@@ -170,42 +106,56 @@ impl TrajectoryMeta {
 mod tests {
     use super::*;
 
+    const FILE: &str = r#"{"schema": "fantasyvln_meta/1", "scene": "00800-TEEsavR23oF", "robot": "spot",
+        "size": 64,
+        "rooms": [{"region": "0", "name": "Hall"}, {"region": "2", "name": "Bathroom"}],
+        "objects": [{"id": 3, "category": "towel", "region": "2", "center": [1.0, 0.5, 2.0],
+                     "height": 0.2}],
+        "steps": [{"folder": "-1_stop_for_towel", "stage": 0, "region": "0", "room": "Hall",
+                   "distance": 7.5,
+                   "views": {"left": {"rooms": [], "objects": []},
+                             "front": {"rooms": [{"region": "2", "name": "Bathroom", "pixels": 9}],
+                                       "objects": [{"id": 3, "category": "towel", "region": "2",
+                                                    "pixels": 812, "distance": 2.41}]},
+                             "right": {"rooms": [], "objects": []}}}]}"#;
+
     #[test]
     fn reads_the_simulator_schema() {
-        let v: Value = serde_json::from_str(
-            r#"{"schema": "fantasyvln_meta/1",
-                "rooms": [{"region": "0", "name": "Hall"}, {"region": "2", "name": "Bathroom"}],
-                "steps": [{"folder": "-1_stop_for_towel", "stage": 0, "region": "0", "room": "Hall",
-                           "distance": 7.5,
-                           "views": {"left": {"rooms": [], "objects": []},
-                                     "front": {"rooms": [{"region": "2", "name": "Bathroom", "pixels": 9}],
-                                               "objects": [{"id": 3, "category": "towel", "region": "2",
-                                                            "pixels": 812, "distance": 2.41}]},
-                                     "right": {"objects": ["sink"]}}},
-                          {"region": "2", "views": {"front": [{"name": "towel"}]}}]}"#,
-        )
-        .unwrap();
-        let folders = vec![
-            "-1_stop_for_towel".to_string(),
-            "0_move_forward_for_towel".to_string(),
-        ];
-        let m = TrajectoryMeta::from_value(&v, &folders).unwrap();
+        let folders = vec!["-1_stop_for_towel".to_string()];
+        let m = TrajectoryMeta::from_meta(&TaskMeta::from_json(FILE).unwrap(), &folders).unwrap();
         let s = m.step("-1_stop_for_towel").unwrap();
         assert_eq!(s.room.as_deref(), Some("Hall"));
         assert_eq!(s.distance, Some(7.5));
-        assert!(s.views[0].is_empty());
+        assert!(s.views[0].is_empty() && s.views[2].is_empty());
         let towel = &s.views[1][0];
         assert_eq!(towel.category, "towel");
         assert_eq!(towel.region.as_deref(), Some("2"));
         assert_eq!(towel.room.as_deref(), Some("Bathroom"));
         assert_eq!(towel.distance, Some(2.41));
-        assert_eq!(s.views[2][0].category, "sink");
-        // second entry: no folder field, matched by position; room resolved from the region.
-        let t = m.step("0_move_forward_for_towel").unwrap();
-        assert_eq!(t.room.as_deref(), Some("Bathroom"));
-        assert_eq!(t.views[1][0].category, "towel");
-        // more entries than folders is an error naming the field
-        let e = TrajectoryMeta::from_value(&v, &folders[..1]).unwrap_err();
-        assert!(format!("{e:#}").contains("\"steps\"[1]"), "{e:#}");
+        // A step of another trajectory is an error naming the field.
+        let e = TrajectoryMeta::from_meta(&TaskMeta::from_json(FILE).unwrap(), &[]).unwrap_err();
+        assert!(format!("{e:#}").contains("\"steps\"[0]"), "{e:#}");
+    }
+
+    /// A renamed field (what the hand-written reader turned into "nothing notable") is an error
+    /// naming it, and so is another schema.
+    #[test]
+    fn a_renamed_field_is_an_error() {
+        // (the field, its new name): the last occurrence is renamed (a view's object, the
+        // stage distance, a view's object list).
+        for (from, to) in [
+            ("\"category\"", "\"name\""),
+            ("\"distance\": 7.5", "\"dist\": 7.5"),
+            ("\"objects\"", "\"visible\""),
+        ] {
+            let at = FILE.rfind(from).unwrap();
+            let renamed = format!("{}{to}{}", &FILE[..at], &FILE[at + from.len()..]);
+            let e = TaskMeta::from_json(&renamed).unwrap_err();
+            let field = to.split('"').nth(1).unwrap();
+            assert!(format!("{e:#}").contains(field), "{field}: {e:#}");
+        }
+        let e = TaskMeta::from_json(&FILE.replace("fantasyvln_meta/1", "fantasyvln_meta/2"))
+            .unwrap_err();
+        assert!(format!("{e:#}").contains("fantasyvln_meta/2"), "{e:#}");
     }
 }
