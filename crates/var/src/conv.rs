@@ -144,21 +144,31 @@ impl CustomOp1 for Im2Col {
 mod tests {
     use super::*;
     use candle_core::{Device, Var};
-    use candle_nn::{Conv2dConfig, VarBuilder, VarMap};
+    use candle_nn::Conv2dConfig;
+    use rand::{Rng, SeedableRng};
+
+    /// Seeded values uniform in [-1, 1) (candle's random tensors are not seeded).
+    fn uniform<S: Into<candle_core::Shape>>(shape: S, seed: u64) -> Result<Tensor> {
+        let shape = shape.into();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let v: Vec<f32> = (0..shape.elem_count())
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu)
+    }
 
     fn conv(k: usize, stride: usize, padding: usize, cin: usize, cout: usize) -> Conv2d {
-        let vm = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
         let cfg = Conv2dConfig {
             padding,
             stride,
             ..Default::default()
         };
-        let c = candle_nn::conv2d(cin, cout, k, cfg, vb).unwrap();
         // Plain tensors (not variables), as loaded checkpoints are: the fast path applies.
-        let w = c.weight().detach();
-        let b = c.bias().map(|b| b.detach());
-        Conv2d::new(candle_nn::Conv2d::new(w, b, cfg))
+        let seed = (k * 1000 + stride * 100 + cin * 10 + cout) as u64;
+        let scale = 1.0 / ((cin * k * k) as f64).sqrt();
+        let w = (uniform((cout, cin, k, k), seed).unwrap() * scale).unwrap();
+        let b = (uniform(cout, seed + 1).unwrap() * scale).unwrap();
+        Conv2d::new(candle_nn::Conv2d::new(w, Some(b), cfg))
     }
 
     /// im2col + gemm equals candle's convolution for the VQ-VAE's kernel shapes, odd sizes.
@@ -172,7 +182,7 @@ mod tests {
             (3, 1, 0, 2, 2, 3, 4),
         ] {
             let c = conv(k, s, p, cin, cout);
-            let x = Tensor::randn(0f32, 1.0, (2, cin, h, w), &dev)?;
+            let x = uniform((2, cin, h, w), (h * 100 + w) as u64)?.to_device(&dev)?;
             assert!(c.fast_path(&x));
             let fast = c.forward(&x)?;
             let reference = c.inner.forward(&x)?;
@@ -191,7 +201,7 @@ mod tests {
     #[test]
     fn training_keeps_the_differentiable_op() -> Result<()> {
         let c = conv(3, 1, 1, 2, 2);
-        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (1, 2, 4, 4), &Device::Cpu)?)?;
+        let x = Var::from_tensor(&uniform((1, 2, 4, 4), 7)?)?;
         assert!(!c.fast_path(x.as_tensor()));
         let g = c.forward(x.as_tensor())?.sum_all()?.backward()?;
         assert!(g.get(x.as_tensor()).is_some());

@@ -186,7 +186,11 @@ mod tests {
     #[test]
     fn separable_apply_is_identity_for_identity_matrix() {
         let dev = Device::Cpu;
-        let x = Tensor::randn(0f32, 1., (2, 3, 4, 4), &dev).unwrap();
+        // Seeded values (candle's random tensors are not seeded).
+        let v: Vec<f32> = (0..96)
+            .map(|i| ((i * 37 % 96) as f32 / 48.0) - 1.0)
+            .collect();
+        let x = Tensor::from_vec(v, (2, 3, 4, 4), &dev).unwrap();
         let eye = Tensor::eye(4, DType::F32, &dev).unwrap();
         let y = apply_separable(&x, &eye).unwrap();
         let d = (x - y).unwrap().abs().unwrap().max_all().unwrap();
