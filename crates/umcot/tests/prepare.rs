@@ -18,7 +18,7 @@ use umcot::export::{export_swift, ImageSource, SwiftRecord};
 use umcot::prepare::{run, PrepareOptions};
 use umcot::source::Split;
 use umcot::vcot::{FutureEncoder, VarScales, VqVaeEncoder};
-use umcot::{build_user_prompt, Mode, PromptInput, SampleStore, WINDOW_SIZE};
+use umcot::{Mode, SampleStore};
 
 fn opts(data: &Path, out: &Path) -> PrepareOptions {
     let mut o = PrepareOptions::new(data, Split::All, out);
@@ -163,6 +163,37 @@ fn check_record(r: &SwiftRecord, e: &Expected, var_tokens: usize, base_history: 
     }
 }
 
+/// The official training prompt (`build_user_prompt` of Fantasy-AMAP/fantasy-vln, with the
+/// mode's gating pair first), written out literally: an independent statement of the text the
+/// prompt builder must produce.
+fn official_prompt(mode: Mode, instruction: &str, history: usize, stops: usize) -> String {
+    let gating = match mode {
+        Mode::NonCot => "<no_textual_think><no_visual_think>",
+        Mode::TCot => "<textual_think><no_visual_think>",
+        Mode::VCot => "<no_textual_think><visual_think>",
+        Mode::MmCot => "<textual_think><visual_think>",
+    };
+    let mut p = format!(
+        "{gating}You are an autonomous navigation robot. You will get a task with historical pictures and current pictures you see.\n\
+         Based on this information, you need to decide your next 5 actions, which could involve <|left|>,<|right|>,<|forward|>. \
+         If you finish your mission, output <|stop|>. Here are some examples: <|left|><|forward|><|forward|><|stop|>, \
+         <|forward|><|forward|><|forward|><|left|><|forward|> or <|stop|>\n"
+    );
+    if history > 0 {
+        p += &format!(
+            "# Your historical pictures are: {}\n",
+            "<image>".repeat(history)
+        );
+    }
+    p += "# Your current observations are left side: <image>, front side: <image>, right side: <image>\n";
+    p += &format!("# Your mission is: {instruction}\n");
+    p += &format!(
+        "PS: The mission is complex. You may infer several sub-tasks within the mission, and output <|stop|> when a sub-task is achieved. \
+         So far, you have output <|stop|> {stops} times. Historical information reflects progress up to the current subgoal. <|NAV|>"
+    );
+    p
+}
+
 /// The upstream-made VQ-VAE (`fixtures/var/vqvae.pth` at the repository root: VAR's 10-scale
 /// schedule, 512 codes); panics naming the path when it is missing.
 fn fixture_vqvae() -> std::path::PathBuf {
@@ -199,19 +230,29 @@ fn export_matches_an_independent_rederivation() {
     let store = SampleStore::open(&out).unwrap();
     assert!(store.manifest().complete);
     assert_eq!(store.manifest().var_tokens_per_image, 16);
-    // The prompt depends only on what the agent has at inference time.
+    // The prompt depends only on what the agent has at inference time: the official text
+    // filled from the folders on disk (instruction from `config.json`, history and stops from
+    // the re-derived slices), not from the sample's own fields.
     for s in store.iter() {
+        let e = by_key[&(s.task_dir.clone(), s.end_folder.clone())];
+        let config: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(data.join(&e.task_dir).join("config.json")).unwrap(),
+        )
+        .unwrap();
+        let instruction = config["Task instruction"].as_str().unwrap();
+        // Augmented copies drop history frames (checked against the base in `check_record`).
+        let history = if s.aug == 0 {
+            e.history.len()
+        } else {
+            s.history.len()
+        };
         for m in Mode::ALL {
-            let p = build_user_prompt(
-                m,
-                &PromptInput {
-                    instruction: &s.instruction,
-                    history_count: s.history.len(),
-                    stop_count: s.stop_count,
-                    window_size: WINDOW_SIZE,
-                },
+            assert_eq!(
+                s.prompt(m),
+                official_prompt(m, instruction, history, e.stop_count),
+                "{} {m}",
+                s.slice_id
             );
-            assert_eq!(p, s.prompt(m));
         }
     }
     let jsonl = d.path().join("out/train.jsonl");
