@@ -1,5 +1,5 @@
 //! The vocabulary of the embedded houses: room types and per-room object category frequencies of
-//! the real benchmark (`data/room_objects.json`, counted from the HM3D scenes LH-VLN ships), and
+//! the real benchmark ([`lhvln::rooms`], counted from the HM3D scenes LH-VLN ships), and
 //! the physical shape, size and placement rule of every object category.
 
 use std::collections::BTreeMap;
@@ -7,9 +7,9 @@ use std::sync::OnceLock;
 
 use anyhow::Context;
 
-/// The embedded copy of `room_objects.json` (the source the embedded houses draw from; the tiny
-/// tokenizer's corpus is generated from it too).
-pub const ROOM_OBJECTS_JSON: &str = include_str!("../data/room_objects.json");
+/// The benchmark's `room_objects.json` ([`lhvln::rooms::ROOM_OBJECTS_JSON`]), the source the
+/// embedded houses draw from.
+pub use lhvln::rooms::ROOM_OBJECTS_JSON;
 
 /// One room type of the benchmark with its object frequencies.
 #[derive(Debug, Clone)]

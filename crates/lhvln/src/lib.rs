@@ -9,6 +9,7 @@ pub mod format;
 pub mod interval;
 pub mod metrics;
 pub mod results;
+pub mod rooms;
 
 pub use env::{Action, Agent, Env, Observation, Pose, Privileged, Views};
 pub use episode::{Episode, EpisodeKind, Robot, Target};

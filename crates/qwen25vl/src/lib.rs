@@ -7,8 +7,8 @@
 //! - [`text`], [`rope`]: the Qwen2 decoder with GQA, M-RoPE, `get_rope_index` and a KV cache.
 //! - [`model`]: the full model (splice of image embeddings, logits); [`generate`]: greedy,
 //!   sampled and constrained decoding with prefix reuse.
-//! - [`tokenizer`], [`chat`], [`vocab`]: the tokenizer, the chat template and the FantasyVLN
-//!   vocabulary extension.
+//! - [`tokenizer`], [`chat`], [`vocab`]: the tokenizer, the chat template and the vocabulary
+//!   extension by a method's own tokens.
 //! - [`lora`], [`trainable`], [`peft`], [`ops`]: LoRA, the trainable parameter set, PEFT adapter
 //!   files, and the differentiable forward mode.
 //! - [`check`], [`bench`]: `fantasyvln model check` and `fantasyvln model bench`.

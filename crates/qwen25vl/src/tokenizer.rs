@@ -1,12 +1,11 @@
 //! The Qwen2.5-VL tokenizer: the `tokenizers` crate on the model's `tokenizer.json`, with the
 //! special-token ids the chat template and the vision splice need, plus a trainer for the small
-//! byte-level BPE of tiny test configs (`assets/tokenizer_tiny/`).
+//! byte-level BPE of tiny test configs (`assets/tokenizer_tiny/`; the corpus is the caller's).
 
 use std::collections::HashSet;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{anyhow, bail, Context};
-use rand::{Rng, SeedableRng};
 use tokenizers::models::bpe::{BpeTrainerBuilder, BPE};
 use tokenizers::models::TrainerWrapper;
 use tokenizers::normalizers::NFC;
@@ -97,11 +96,6 @@ pub const TINY_TOKENIZER_JSON: &[u8] =
 
 /// Size of the tiny tokenizer's vocabulary (equal to the tiny fixture model's `vocab_size`).
 pub const TINY_VOCAB_SIZE: usize = 600;
-
-/// The path of the tiny tokenizer asset in the source tree.
-pub fn tiny_tokenizer_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tokenizer_tiny/tokenizer.json")
-}
 
 impl QwenTokenizer {
     /// Wraps a loaded tokenizer; errors if a special token the template needs is missing.
@@ -338,94 +332,4 @@ pub fn train_tiny_bpe(corpus: &[String], total_vocab: usize) -> anyhow::Result<Q
         );
     }
     Ok(q)
-}
-
-/// A deterministic LH-VLN-like training corpus for the tiny tokenizer: multi-stage instructions
-/// over the room types and objects of `room_objects.json` (the simulator's copy,
-/// `housesim::catalog::ROOM_OBJECTS_JSON`), navigation prompts, action words and reasoning
-/// phrases. `n` instructions are generated with `seed`.
-pub fn tiny_corpus(room_objects_json: &str, n: usize, seed: u64) -> anyhow::Result<Vec<String>> {
-    let v: serde_json::Value =
-        serde_json::from_str(room_objects_json).context("parsing room_objects.json")?;
-    let rooms = v
-        .get("rooms")
-        .and_then(|r| r.as_object())
-        .ok_or_else(|| anyhow!("room_objects.json: missing object field `rooms`"))?;
-    let mut table: Vec<(String, Vec<String>)> = Vec::new();
-    for (room, info) in rooms {
-        let objs = info
-            .get("objects")
-            .and_then(|o| o.as_object())
-            .ok_or_else(|| anyhow!("room_objects.json: room {room:?} has no `objects`"))?;
-        let mut names: Vec<String> = objs.keys().cloned().collect();
-        names.sort();
-        table.push((room.to_lowercase(), names));
-    }
-    table.sort();
-    if table.is_empty() {
-        bail!("room_objects.json: `rooms` is empty");
-    }
-    let verbs = ["Find", "Go to", "Locate", "Walk to", "Move to", "Head to"];
-    let links = [
-        ", then",
-        ", and then",
-        ". After that,",
-        ". Next,",
-        " and finally",
-    ];
-    let carry = ["take", "bring", "carry", "move"];
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut out = Vec::with_capacity(n + 64);
-    for _ in 0..n {
-        let stages = rng.random_range(2..=4usize);
-        let mut s = String::new();
-        for k in 0..stages {
-            let (room, objs) = &table[rng.random_range(0..table.len())];
-            let obj = if objs.is_empty() {
-                "door".to_string()
-            } else {
-                objs[rng.random_range(0..objs.len())].clone()
-            };
-            if k == 0 {
-                if rng.random_bool(0.3) {
-                    s.push_str(&format!(
-                        "Please {} the {obj} in the {room}",
-                        carry[rng.random_range(0..carry.len())]
-                    ));
-                } else {
-                    s.push_str(&format!(
-                        "{} the {obj} in the {room}",
-                        verbs[rng.random_range(0..verbs.len())]
-                    ));
-                }
-            } else {
-                s.push_str(&format!(
-                    "{} {} the {obj} in the {room}",
-                    links[rng.random_range(0..links.len())],
-                    verbs[rng.random_range(0..verbs.len())].to_lowercase()
-                ));
-            }
-        }
-        s.push('.');
-        out.push(s);
-    }
-    let fixed = [
-        "You are a helpful assistant.",
-        "You are an autonomous navigation robot. You will get a task with historical pictures and current pictures you see.",
-        "Based on this information, you need to decide your next 5 actions, which could involve <|left|>, <|right|>, <|forward|>. If you finish your mission, output <|stop|>.",
-        "Your historical pictures are: ",
-        "Your current observations are left side: , front side: , right side: .",
-        "Your mission is: ",
-        "You have completed 0 subtasks. You have completed 1 subtask. You have completed 2 subtasks.",
-        "Semantic Plan: Visual Description: Action Planning: Visual Imagination:",
-        "The target is not visible yet, so I should turn left and move forward along the corridor.",
-        "I can see the bed on the right side; I will turn right and walk forward until I reach it, then stop.",
-        "forward left right stop turn move walk 0 1 2 3 4 5 6 7 8 9 10 20 30 60 90 meters degrees",
-    ];
-    for f in fixed {
-        for _ in 0..8 {
-            out.push(f.to_string());
-        }
-    }
-    Ok(out)
 }

@@ -1,5 +1,5 @@
 //! Training readiness on the tiny fixture model (`fixtures/qwen25vl_tiny`): with the
-//! FantasyVLN vocabulary extension and LoRA on every language-model linear layer, the
+//! FantasyVLN-shaped vocabulary extension and LoRA on every language-model linear layer, the
 //! differentiable forward gives every LoRA factor and every new token row a non-zero gradient,
 //! and the gradients match central finite differences.
 
@@ -9,7 +9,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use qwen25vl::lora::{apply_lora, LoraConfig};
 use qwen25vl::tokenizer::QwenTokenizer;
 use qwen25vl::trainable::Trainable;
-use qwen25vl::vocab::{extend_tokenizer, ExtendedVocab, FantasyTokens};
+use qwen25vl::vocab::{extend_tokenizer, ExtendedVocab};
 use qwen25vl::{ForwardInput, ForwardMode, Qwen25VL};
 
 mod common;
@@ -21,13 +21,12 @@ fn fixture() -> PathBuf {
 struct Setup {
     model: Qwen25VL,
     vocab: ExtendedVocab,
-    tokens: FantasyTokens,
     new_ids: std::ops::Range<u32>,
 }
 
 fn setup(dtype: DType) -> Setup {
     let mut tok = QwenTokenizer::tiny().unwrap();
-    let ext = extend_tokenizer(&mut tok).unwrap();
+    let ext = extend_tokenizer(&mut tok, &common::added_tokens()).unwrap();
     let mut model = Qwen25VL::load(&fixture(), dtype, &Device::Cpu).unwrap();
     let vocab = ExtendedVocab::extend(&mut model, &ext).unwrap();
     let cfg = LoraConfig {
@@ -41,7 +40,6 @@ fn setup(dtype: DType) -> Setup {
     Setup {
         model,
         vocab,
-        tokens: ext.tokens,
         new_ids: ext.first_new_id as u32..ext.tokenizer_len as u32,
     }
 }
@@ -117,20 +115,20 @@ fn every_lora_factor_and_new_token_row_gets_a_gradient() {
     let t = trainable(&mut s);
     assert_eq!(t.len(), 2 * 7 * 2 + 2);
     let (fx_ids, emb, grids) = fixture_inputs(&s.model);
-    let tk = s.tokens;
     let im_start = 585u32;
     let im_end = 586u32;
     // Loss over the fixture's image prompt followed by an answer, plus every new token in
     // text-only chunks (so each new embedding row is used once).
     let total = |m: &Qwen25VL| -> Tensor {
         let mut ids = fx_ids.clone();
+        // <no_textual_think><no_visual_think><answer><|forward|><|left|></answer><|im_end|>
         ids.extend([
-            tk.no_textual_think,
-            tk.no_visual_think,
-            tk.answer_start,
-            tk.forward,
-            tk.left,
-            tk.answer_end,
+            common::added_id(13),
+            common::added_id(14),
+            common::added_id(9),
+            common::added_id(1),
+            common::added_id(2),
+            common::added_id(10),
             im_end,
         ]);
         let mut loss = seq_loss(m, &ids, Some(&emb), &grids);
@@ -244,23 +242,26 @@ fn gradients_match_finite_differences() {
         .filter(|p| p.name.ends_with("lora_B.weight"))
     {
         let shape = p.var.as_tensor().shape().clone();
+        let seed = p.name.bytes().fold(401u64, |h, b| {
+            (h ^ u64::from(b)).wrapping_mul(0x100_0000_01B3)
+        });
         p.var
-            .set(&Tensor::randn(0f32, 0.05, shape, &Device::Cpu).unwrap())
+            .set(&common::randn(0.05, shape, seed).unwrap())
             .unwrap();
     }
     let (mut ids, emb, grids) = fixture_inputs(&s.model);
-    let tk = s.tokens;
+    // <textual_think><visual_think><var><|5|><|4096|></var><answer><|forward|><|stop|></answer>
     ids.extend([
-        tk.textual_think,
-        tk.visual_think,
-        tk.var_start,
-        tk.var_id(5).unwrap(),
-        tk.var_id(4096).unwrap(),
-        tk.var_end,
-        tk.answer_start,
-        tk.forward,
-        tk.stop,
-        tk.answer_end,
+        common::added_id(11),
+        common::added_id(12),
+        common::added_id(7),
+        common::added_id(15 + 5),
+        common::added_id(15 + 4096),
+        common::added_id(8),
+        common::added_id(9),
+        common::added_id(1),
+        common::added_id(0),
+        common::added_id(10),
     ]);
     let loss_fn = |m: &Qwen25VL| -> f64 {
         seq_loss(m, &ids, Some(&emb), &grids)

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 use qwen25vl::lora::{apply_lora, LoraConfig, LoraLinear};
 use qwen25vl::peft::{self, PeftLayout, TokenRowsRef};
-use qwen25vl::vocab::{ExtendedVocab, TokenRows, VAR_TOKEN_COUNT};
+use qwen25vl::vocab::{ExtendedVocab, TokenRows};
 use qwen25vl::{ForwardInput, ForwardMode, Qwen25VL};
 
 mod common;
@@ -55,11 +55,12 @@ fn names() -> Vec<String> {
 fn layers() -> Vec<(String, LoraLinear)> {
     names()
         .into_iter()
-        .map(|n| {
+        .enumerate()
+        .map(|(k, n)| {
             (
                 n,
                 LoraLinear::new(
-                    Tensor::randn(0f32, 0.3, (12, 16), &Device::Cpu).unwrap(),
+                    common::randn(0.3, (12, 16), 301 + 1000 * k as u64).unwrap(),
                     None,
                 ),
             )
@@ -78,20 +79,20 @@ fn save_and_read_round_trip() {
         ..Default::default()
     };
     apply_lora(src.iter_mut().map(|(n, l)| (n.as_str(), l)), &cfg, 9).unwrap();
-    for (_, l) in &src {
+    for (k, (_, l)) in src.iter().enumerate() {
         if let Some(ad) = &l.adapter {
-            ad.b.set(&Tensor::randn(0f32, 0.2, (12, 4), &dev).unwrap())
+            ad.b.set(&common::randn(0.2, (12, 4), 302 + 1000 * k as u64).unwrap())
                 .unwrap();
         }
     }
-    let w = Tensor::randn(0f32, 1.0, (600, 16), &dev).unwrap();
-    let n_new = 15 + VAR_TOKEN_COUNT;
+    let w = common::randn(1.0, (600, 16), 303).unwrap();
+    let n_new = common::added_tokens().len();
     let embed = TokenRows::extend(&w, 600, 600 + n_new).unwrap();
     embed
         .extra
         .as_ref()
         .unwrap()
-        .set(&Tensor::randn(0f32, 1.0, (n_new, 16), &dev).unwrap())
+        .set(&common::randn(1.0, (n_new, 16), 304).unwrap())
         .unwrap();
     let head = TokenRows::extend(&w, 600, 600 + n_new).unwrap();
     let dir = tempfile::tempdir().unwrap();
@@ -149,7 +150,7 @@ fn save_and_read_round_trip() {
             .unwrap(),
         14
     );
-    let x = Tensor::randn(0f32, 1.0, (3, 16), &dev).unwrap();
+    let x = common::randn(1.0, (3, 16), 305).unwrap();
     for ((n, a), (_, b)) in src.iter().zip(&dst) {
         assert!(
             max_abs(&a.forward(&x).unwrap(), &b.forward(&x).unwrap()) < 1e-6,
@@ -335,19 +336,22 @@ fn export_fantasyvln_adapter() {
     let dev = Device::Cpu;
     let (mut model, vocab, cfg) = tiny_with_adapter();
     // Non-trivial factors and rows, as after training.
-    for (_, l) in model.linears_mut() {
+    for (k, (_, l)) in model.linears_mut().into_iter().enumerate() {
         if let Some(ad) = &l.adapter {
             let s = ad.b.as_tensor().shape().clone();
-            ad.b.set(&Tensor::randn(0f32, 0.05, s, &dev).unwrap())
+            ad.b.set(&common::randn(0.05, s, 306 + 1000 * k as u64).unwrap())
                 .unwrap();
         }
     }
-    for rows in [&vocab.embed_tokens, vocab.lm_head.as_ref().unwrap()] {
+    for (k, rows) in [&vocab.embed_tokens, vocab.lm_head.as_ref().unwrap()]
+        .into_iter()
+        .enumerate()
+    {
         let s = rows.extra.as_ref().unwrap().as_tensor().shape().clone();
         rows.extra
             .as_ref()
             .unwrap()
-            .set(&Tensor::randn(0f32, 0.5, s, &dev).unwrap())
+            .set(&common::randn(0.5, s, 307 + 1000 * k as u64).unwrap())
             .unwrap();
     }
     vocab.install(&mut model).unwrap();

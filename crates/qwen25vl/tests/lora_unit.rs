@@ -5,6 +5,8 @@ use candle_core::{DType, Device, Tensor, Var};
 use qwen25vl::lora::{apply_lora, LoraConfig, LoraLinear};
 use qwen25vl::trainable::Trainable;
 
+mod common;
+
 fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
     (a - b)
         .unwrap()
@@ -21,13 +23,12 @@ fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
 }
 
 fn layer(out: usize, inp: usize, bias: bool, dtype: DType) -> LoraLinear {
-    let dev = Device::Cpu;
-    let w = Tensor::randn(0f32, 0.5, (out, inp), &dev)
+    let w = common::randn(0.5, (out, inp), 101 + (out * 7919 + inp) as u64)
         .unwrap()
         .to_dtype(dtype)
         .unwrap();
     let b = bias.then(|| {
-        Tensor::randn(0f32, 0.5, out, &dev)
+        common::randn(0.5, out, 102 + (out * 7919 + inp) as u64)
             .unwrap()
             .to_dtype(dtype)
             .unwrap()
@@ -38,8 +39,15 @@ fn layer(out: usize, inp: usize, bias: bool, dtype: DType) -> LoraLinear {
 fn randomize_b(l: &LoraLinear, seed_scale: f32) {
     let ad = l.adapter.as_ref().unwrap();
     let shape = ad.b.as_tensor().shape().clone();
-    ad.b.set(&Tensor::randn(0f32, seed_scale, shape, &Device::Cpu).unwrap())
-        .unwrap();
+    ad.b.set(
+        &common::randn(
+            f64::from(seed_scale),
+            shape.clone(),
+            103 + shape.elem_count() as u64,
+        )
+        .unwrap(),
+    )
+    .unwrap();
 }
 
 #[test]
@@ -51,7 +59,7 @@ fn peft_init_and_identity_at_init() {
         dropout: 0.0,
         ..Default::default()
     };
-    let x = Tensor::randn(0f32, 1.0, (3, 5, 40), &Device::Cpu).unwrap();
+    let x = common::randn(1.0, (3, 5, 40), 104).unwrap();
     let before = l.forward(&x).unwrap();
     l.attach_adapter(&cfg, 7).unwrap();
     let ad = l.adapter.as_ref().unwrap();
@@ -107,7 +115,7 @@ fn forward_equals_the_peft_formula() {
     };
     l.attach_adapter(&cfg, 1).unwrap();
     randomize_b(&l, 0.3);
-    let x = Tensor::randn(0f32, 1.0, (7, 20), &Device::Cpu).unwrap();
+    let x = common::randn(1.0, (7, 20), 105).unwrap();
     let ad = l.adapter.as_ref().unwrap();
     let want = (x
         .matmul(&l.weight.t().unwrap())
@@ -137,7 +145,7 @@ fn merge_equals_unmerged_and_unmerge_restores() {
         };
         l.attach_adapter(&cfg, 3).unwrap();
         randomize_b(&l, 0.2);
-        let x = Tensor::randn(0f32, 1.0, (2, 6, 48), &Device::Cpu)
+        let x = common::randn(1.0, (2, 6, 48), 106)
             .unwrap()
             .to_dtype(dtype)
             .unwrap();
@@ -240,7 +248,7 @@ fn frozen_adapter_gets_no_gradient_and_dropout_only_in_training() {
     };
     l.attach_adapter(&cfg, 5).unwrap();
     randomize_b(&l, 0.5);
-    let x = Tensor::randn(0f32, 1.0, (64, 10), &Device::Cpu).unwrap();
+    let x = common::randn(1.0, (64, 10), 107).unwrap();
     let eval = l.forward(&x).unwrap();
     assert_eq!(
         max_abs(&eval, &l.forward(&x).unwrap()),
@@ -293,7 +301,10 @@ fn gradients_match_finite_differences_f64() {
     };
     l.attach_adapter(&cfg, 11).unwrap();
     randomize_b(&l, 0.4);
-    let x = Tensor::randn(0f64, 1.0, (4, 7), &dev).unwrap();
+    let x = common::randn(1.0, (4, 7), 108)
+        .unwrap()
+        .to_dtype(DType::F64)
+        .unwrap();
     let loss = |l: &LoraLinear| -> Tensor {
         l.forward(&x)
             .unwrap()

@@ -1,14 +1,17 @@
-//! Chat template, image-pad expansion, answer mask, FantasyVLN vocabulary extension and the
-//! extended token matrices.
+//! Chat template, image-pad expansion, answer mask, vocabulary extension by given tokens and
+//! the extended token matrices.
 
 use candle_core::{DType, Device, Tensor, Var};
 use qwen25vl::chat::{self, ChatOptions, Message, Part, Role, IGNORE_INDEX};
 use qwen25vl::tokenizer::QwenTokenizer;
-use qwen25vl::vocab::{self, FantasyTokens, TokenRows, FANTASY_NAMED_TOKENS, VAR_TOKEN_COUNT};
+use qwen25vl::vocab::{self, TokenRows};
+
+mod common;
+use common::{added_id, added_tokens, CODE_TOKENS, NAMED_TOKENS};
 
 fn extended() -> (QwenTokenizer, vocab::VocabExtension) {
     let mut tok = QwenTokenizer::tiny().unwrap();
-    let ext = vocab::extend_tokenizer(&mut tok).unwrap();
+    let ext = vocab::extend_tokenizer(&mut tok, &added_tokens()).unwrap();
     (tok, ext)
 }
 
@@ -181,60 +184,47 @@ fn bad_chat_input_is_an_error() {
 fn vocabulary_extension_ids_and_order() {
     let (tok, ext) = extended();
     assert_eq!(ext.first_new_id, 600);
-    assert_eq!(ext.tokenizer_len, 600 + 15 + VAR_TOKEN_COUNT);
+    assert_eq!(ext.tokenizer_len, 600 + 15 + CODE_TOKENS);
     assert_eq!(ext.embedding_rows(600), 4712);
-    let t = ext.tokens;
-    assert_eq!(t.action_ids(), [600, 601, 602, 603]);
-    assert_eq!(
-        (t.nav, t.think_start, t.think_end, t.var_start, t.var_end),
-        (604, 605, 606, 607, 608)
-    );
-    assert_eq!((t.answer_start, t.answer_end), (609, 610));
-    assert_eq!(
-        (
-            t.textual_think,
-            t.visual_think,
-            t.no_textual_think,
-            t.no_visual_think
-        ),
-        (611, 612, 613, 614)
-    );
-    assert_eq!(t.var_base, 615);
-    assert_eq!(t.var_id(4096).unwrap(), 4711);
-    assert!(t.var_id(4097).is_err());
-    assert_eq!(t.var_code(615 + 42), Some(42));
-    assert_eq!(t.name_of(612).as_deref(), Some("<visual_think>"));
-    assert_eq!(t.gating(false, true), [613, 612]);
-    for (k, name) in FANTASY_NAMED_TOKENS.iter().enumerate() {
-        assert_eq!(tok.token_to_id(name), Some(600 + k as u32));
-        assert_eq!(tok.encode(name).unwrap(), vec![600 + k as u32], "{name}");
+    assert_eq!(ext.embedding_rows(5000), 5000);
+    for (k, name) in NAMED_TOKENS.iter().enumerate() {
+        assert_eq!(tok.token_to_id(name), Some(added_id(k)));
+        assert_eq!(tok.encode(name).unwrap(), vec![added_id(k)], "{name}");
     }
     assert_eq!(
         tok.encode("<|forward|><|4096|> <|0|>").unwrap()[..2],
         [601, 4711]
     );
-    assert_eq!(FantasyTokens::from_tokenizer(&tok).unwrap(), t);
     // Idempotent.
     let mut tok2 = tok.clone();
-    assert_eq!(vocab::extend_tokenizer(&mut tok2).unwrap().tokens, t);
+    assert_eq!(
+        vocab::extend_tokenizer(&mut tok2, &added_tokens()).unwrap(),
+        ext
+    );
     assert_eq!(tok2.vocab_size(), tok.vocab_size());
     // The extended tokenizer survives a save / load.
     let dir = tempfile::tempdir().unwrap();
     tok.save(dir.path().join("tokenizer.json")).unwrap();
     let back = QwenTokenizer::from_model_dir(dir.path()).unwrap();
-    assert_eq!(FantasyTokens::from_tokenizer(&back).unwrap(), t);
-    // Not extended: a clear error.
-    let err = FantasyTokens::from_tokenizer(&QwenTokenizer::tiny().unwrap())
+    let list = added_tokens();
+    for (k, name) in list.iter().enumerate() {
+        assert_eq!(back.token_to_id(name), Some(added_id(k)), "{name}");
+    }
+    // Tokens partly present (in another order) cannot form one range: a clear error.
+    let mut partial = QwenTokenizer::tiny().unwrap();
+    vocab::extend_tokenizer(&mut partial, &list[1..3]).unwrap();
+    let err = vocab::extend_tokenizer(&mut partial, &list[..3])
         .unwrap_err()
         .to_string();
-    assert!(err.contains("<|0|>") && err.contains("extension"), "{err}");
+    assert!(err.contains("contiguous"), "{err}");
+    assert!(vocab::extend_tokenizer(&mut partial, &[]).is_err());
 }
 
 #[test]
 fn token_rows_extend_embed_project_and_gradients() {
     let dev = Device::Cpu;
     let (rows, hidden, first, new_rows) = (10usize, 6usize, 8usize, 13usize);
-    let w = Tensor::randn(0f32, 1.0, (rows, hidden), &dev).unwrap();
+    let w = common::randn(1.0, (rows, hidden), 201).unwrap();
     let tr = TokenRows::extend(&w, first, new_rows).unwrap();
     assert_eq!(
         (tr.n_base(), tr.rows(), tr.hidden()),
@@ -266,7 +256,7 @@ fn token_rows_extend_embed_project_and_gradients() {
     // Make the new rows distinct, then compare the split lookup with a plain lookup.
     let extra = tr.extra.as_ref().unwrap();
     extra
-        .set(&Tensor::randn(0f32, 1.0, (new_rows - first, hidden), &dev).unwrap())
+        .set(&common::randn(1.0, (new_rows - first, hidden), 202).unwrap())
         .unwrap();
     let ids = Tensor::new(&[[0u32, 9, 7, 12], [8, 1, 11, 3]], &dev).unwrap();
     let e = tr.embed(&ids).unwrap();
@@ -299,7 +289,7 @@ fn token_rows_extend_embed_project_and_gradients() {
     assert!(per_row[0] > 0.0 && per_row[1] > 0.0 && per_row[3] > 0.0 && per_row[4] > 0.0);
     assert_eq!(per_row[2], 0.0);
     // Projection equals x W^T with the full matrix, and its gradient reaches the new rows.
-    let x = Tensor::randn(0f32, 1.0, (3, hidden), &dev).unwrap();
+    let x = common::randn(1.0, (3, hidden), 203).unwrap();
     let y = tr.project(&x).unwrap();
     let want = x.matmul(&tr.weight().unwrap().t().unwrap()).unwrap();
     let diff = (y.clone() - want)

@@ -1,45 +1,10 @@
-//! The tiny BPE tokenizer asset: reproducibility, special ids, agreement with the tiny fixture.
-//!
-//! Regenerate the asset with
-//! `cargo test -p qwen25vl --test tokenizer_tiny -- --ignored regenerate_tiny_tokenizer`.
+//! The tiny BPE tokenizer asset: special ids, agreement with the tiny fixture, round trips.
+//! (Its reproducibility from the instruction corpus is umcot's test: the corpus is the
+//! method's, `umcot/tests/tiny_tokenizer.rs`.)
 
-use qwen25vl::tokenizer::{self, QwenTokenizer, TINY_SPECIAL_ORDER, TINY_VOCAB_SIZE};
-
-/// Instructions generated for the corpus.
-const CORPUS_SIZE: usize = 4000;
-/// Seed of the corpus generator.
-const CORPUS_SEED: u64 = 20260113;
+use qwen25vl::tokenizer::{QwenTokenizer, TINY_SPECIAL_ORDER, TINY_VOCAB_SIZE};
 
 mod common;
-
-fn train() -> QwenTokenizer {
-    let corpus = tokenizer::tiny_corpus(
-        housesim::catalog::ROOM_OBJECTS_JSON,
-        CORPUS_SIZE,
-        CORPUS_SEED,
-    )
-    .unwrap();
-    tokenizer::train_tiny_bpe(&corpus, TINY_VOCAB_SIZE).unwrap()
-}
-
-#[test]
-#[ignore = "writes assets/tokenizer_tiny/tokenizer.json"]
-fn regenerate_tiny_tokenizer() {
-    let tok = train();
-    tok.save(tokenizer::tiny_tokenizer_path()).unwrap();
-}
-
-#[test]
-fn tiny_tokenizer_is_reproducible() {
-    let retrained: serde_json::Value =
-        serde_json::from_str(&train().to_json(false).unwrap()).unwrap();
-    let shipped: serde_json::Value =
-        serde_json::from_slice(tokenizer::TINY_TOKENIZER_JSON).unwrap();
-    assert!(
-        retrained == shipped,
-        "retraining gives a different tokenizer than the shipped asset"
-    );
-}
 
 #[test]
 fn tiny_tokenizer_special_ids_match_the_fixture_config() {

@@ -21,9 +21,11 @@ pub mod slice;
 pub mod source;
 pub mod stats;
 pub mod store;
+pub mod tiny_tokenizer;
 pub mod tokens;
 pub mod train;
 pub mod vcot;
+pub mod vocab;
 
 pub use prompt::{build_answer, build_user_prompt, Mode, PromptInput, WINDOW_SIZE};
 pub use slice::{RawSlice, SliceParams};

@@ -19,18 +19,93 @@ use qwen25vl::peft::{read_adapter, save_model_adapter, PeftLayout};
 use qwen25vl::preprocess::ImageProcessor;
 use qwen25vl::tokenizer::QwenTokenizer;
 use qwen25vl::trainable::Trainable;
-use qwen25vl::vocab::{extend_tokenizer, ExtendedVocab, FantasyTokens};
+use qwen25vl::vocab::ExtendedVocab;
 use qwen25vl::weights::RandomInit;
 use qwen25vl::{Config, ForwardInput, ForwardMode, Grid, Qwen25VL};
 use serde::{Deserialize, Serialize};
 
 use crate::prompt::IMAGE_PLACEHOLDER;
+pub use crate::tiny_tokenizer::{tiny_tokenizer, TINY_VOCAB};
+use crate::vocab::{extend_tokenizer, FantasyTokens};
 
 /// The built-in tiny architecture (random init, trains on a CPU).
 pub const TINY_CONFIG: &str = include_str!("presets/tiny.json");
 
 /// The spec file of a checkpoint directory.
 pub const SPEC_FILE: &str = "nav_model.json";
+
+/// The tokenizer of a checkpoint directory (extended by the FantasyVLN tokens): loading uses it
+/// instead of training or reading the preset's, so a saved run keeps its ids.
+pub const TOKENIZER_FILE: &str = "tokenizer.json";
+
+/// The `tiny` base architecture (`config.json` layout) of a checkpoint directory.
+pub const BASE_CONFIG_FILE: &str = "base_config.json";
+
+/// Which base a [`ModelSpec`] builds on (`tiny` / `dir` on disk).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    /// The built-in random-init architecture with the small BPE tokenizer.
+    Tiny,
+    /// A hub checkpoint directory (`model_dir`), e.g. Qwen2.5-VL-3B/7B-Instruct.
+    Dir,
+}
+
+/// The computation dtype of a [`ModelSpec`] (`f32` / `bf16` / `f16` on disk).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelDtype {
+    /// 32-bit float.
+    F32,
+    /// bfloat16.
+    Bf16,
+    /// IEEE half.
+    F16,
+}
+
+impl ModelDtype {
+    /// The candle dtype.
+    pub fn candle(self) -> DType {
+        match self {
+            ModelDtype::F32 => DType::F32,
+            ModelDtype::Bf16 => DType::BF16,
+            ModelDtype::F16 => DType::F16,
+        }
+    }
+}
+
+/// The spread of the `tiny` preset's random weights (`fan_in` / `hf` on disk).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Init {
+    /// Std `1/sqrt(fan_in)` per matrix.
+    FanIn,
+    /// Std 0.02 (transformers' `initializer_range`).
+    Hf,
+}
+
+impl Init {
+    /// The random-init rule of the weights.
+    pub fn random_init(self) -> RandomInit {
+        match self {
+            Init::FanIn => RandomInit::FanIn,
+            Init::Hf => RandomInit::Std(0.02),
+        }
+    }
+}
+
+macro_rules! on_disk_name {
+    ($($t:ty),*) => {$(
+        impl std::fmt::Display for $t {
+            /// The name as written in config and spec files.
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                let v = serde_json::to_value(self).map_err(|_| std::fmt::Error)?;
+                f.write_str(v.as_str().unwrap_or_default())
+            }
+        }
+    )*};
+}
+on_disk_name!(Preset, ModelDtype, Init);
 
 /// Which base model, how images are sized, and the LoRA settings.
 ///
@@ -41,7 +116,7 @@ pub const SPEC_FILE: &str = "nav_model.json";
 pub struct ModelSpec {
     /// `tiny` (the built-in random-init architecture with the small BPE tokenizer) or `dir`
     /// (a hub checkpoint directory, e.g. Qwen2.5-VL-3B/7B-Instruct).
-    pub preset: String,
+    pub preset: Preset,
     /// The checkpoint directory of the `dir` preset.
     pub model_dir: Option<PathBuf>,
     /// Seed of the random base weights (`tiny`) and of the LoRA init.
@@ -56,7 +131,7 @@ pub struct ModelSpec {
     /// LoRA dropout (candle's dropout is not seeded: keep 0 for bit-exact resume).
     pub lora_dropout: f64,
     /// Computation dtype: `f32`, `bf16` or `f16`.
-    pub dtype: String,
+    pub dtype: ModelDtype,
     /// Std of seeded Gaussian noise added to the new token rows after their mean init. A
     /// random-init base (`tiny`) needs it: with identical rows the four gating pairs are
     /// indistinguishable until training separates them. 0 keeps the plain mean init.
@@ -77,38 +152,33 @@ pub struct ModelSpec {
     /// the default) or `hf` (std 0.02, transformers' `initializer_range`, under which a 64-wide
     /// model starts with uniform attention that LoRA hardly leaves; the setting of the runs
     /// before 2026-12-17).
-    pub init: String,
-}
-
-fn default_dtype() -> String {
-    "f32".into()
+    pub init: Init,
 }
 
 /// A `[model]` table as written: any key but `preset` may be missing.
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct PartialModelSpec {
-    preset: String,
+    preset: Preset,
     model_dir: Option<PathBuf>,
     seed: Option<u64>,
     image_side: Option<usize>,
     lora_r: Option<usize>,
     lora_alpha: Option<f64>,
     lora_dropout: Option<f64>,
-    dtype: Option<String>,
+    dtype: Option<ModelDtype>,
     new_rows_noise: Option<f64>,
     lora_vision: Option<bool>,
     base_adapter: Option<PathBuf>,
-    init: Option<String>,
+    init: Option<Init>,
 }
 
 impl TryFrom<PartialModelSpec> for ModelSpec {
     type Error = String;
     fn try_from(p: PartialModelSpec) -> std::result::Result<ModelSpec, String> {
-        let base = match p.preset.as_str() {
-            "tiny" => ModelSpec::tiny(0),
-            "dir" => ModelSpec::dir(PathBuf::new(), 0),
-            other => return Err(format!("model preset {other:?} is not one of tiny, dir")),
+        let base = match p.preset {
+            Preset::Tiny => ModelSpec::tiny(0),
+            Preset::Dir => ModelSpec::dir(PathBuf::new(), 0),
         };
         ModelSpec {
             preset: p.preset,
@@ -178,18 +248,18 @@ impl ModelSpec {
     /// The `tiny` preset: 112-pixel views, LoRA rank 32 / alpha 64, no dropout.
     pub fn tiny(seed: u64) -> ModelSpec {
         ModelSpec {
-            preset: "tiny".into(),
+            preset: Preset::Tiny,
             model_dir: None,
             seed,
             image_side: 112,
             lora_r: 32,
             lora_alpha: 64.0,
             lora_dropout: 0.0,
-            dtype: default_dtype(),
+            dtype: ModelDtype::F32,
             new_rows_noise: 0.02,
             lora_vision: false,
             base_adapter: None,
-            init: "fan_in".into(),
+            init: Init::FanIn,
         }
     }
 
@@ -197,7 +267,7 @@ impl ModelSpec {
     /// 448-pixel views).
     pub fn dir(model_dir: PathBuf, seed: u64) -> ModelSpec {
         ModelSpec {
-            preset: "dir".into(),
+            preset: Preset::Dir,
             model_dir: Some(model_dir),
             image_side: 448,
             lora_dropout: 0.05,
@@ -224,15 +294,6 @@ impl ModelSpec {
             ..base
         }
     }
-
-    fn dtype(&self) -> Result<DType> {
-        Ok(match self.dtype.as_str() {
-            "f32" => DType::F32,
-            "bf16" => DType::BF16,
-            "f16" => DType::F16,
-            other => bail!("model dtype {other:?} is not one of f32, bf16, f16"),
-        })
-    }
 }
 
 /// The policy network and everything needed to feed it.
@@ -249,6 +310,8 @@ pub struct NavModel {
     pub tokenizer: QwenTokenizer,
     /// Image preprocessing (sized by `spec.image_side`).
     pub processor: ImageProcessor,
+    /// The `tiny` base architecture (saved as [`BASE_CONFIG_FILE`]).
+    base_config: Option<serde_json::Value>,
     cache: HashMap<u64, (Tensor, Grid)>,
 }
 
@@ -261,6 +324,11 @@ pub fn tiny_config() -> Result<Config> {
 }
 
 fn tiny_config_for(tok: &QwenTokenizer) -> Result<Config> {
+    Config::from_value(&tiny_config_value(tok)?).context("the built-in tiny config")
+}
+
+/// The `tiny` architecture as `config.json` text, with the ids of `tok`.
+fn tiny_config_value(tok: &QwenTokenizer) -> Result<serde_json::Value> {
     let mut v: serde_json::Value =
         serde_json::from_str(TINY_CONFIG).context("the built-in tiny config")?;
     let sp = tok.specials();
@@ -269,51 +337,96 @@ fn tiny_config_for(tok: &QwenTokenizer) -> Result<Config> {
     v["video_token_id"] = sp.video_pad.into();
     v["vision_start_token_id"] = sp.vision_start.into();
     v["vision_end_token_id"] = sp.vision_end.into();
-    Config::from_value(&v).context("the built-in tiny config")
+    Ok(v)
 }
 
+/// The tokenizer and, for `tiny`, the base architecture a directory written by
+/// [`NavModel::save`] holds; `None` for a directory from before they were saved.
+fn saved_base(
+    dir: &Path,
+    spec: &ModelSpec,
+) -> Result<Option<(QwenTokenizer, Option<serde_json::Value>)>> {
+    let tok_path = dir.join(TOKENIZER_FILE);
+    if !tok_path.is_file() {
+        return Ok(None);
+    }
+    let tok = QwenTokenizer::from_file(&tok_path)?;
+    let cfg = if spec.preset == Preset::Tiny {
+        let path = dir.join(BASE_CONFIG_FILE);
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "reading {} (saved beside {})",
+                path.display(),
+                tok_path.display()
+            )
+        })?;
+        Some(serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?)
+    } else {
+        None
+    };
+    Ok(Some((tok, cfg)))
+}
+
+/// The base model of `spec`, its tokenizer and processor, and (for `tiny`) the architecture it
+/// was built from. The tokenizer and architecture come from `saved` when that directory holds
+/// them (a checkpoint, a domain base), else from the preset (for `tiny`, the tokenizer trained
+/// in-process).
 fn base_model(
     spec: &ModelSpec,
     device: &Device,
-) -> Result<(Qwen25VL, QwenTokenizer, ImageProcessor)> {
-    let dtype = spec.dtype()?;
+    saved: Option<&Path>,
+) -> Result<(
+    Qwen25VL,
+    QwenTokenizer,
+    ImageProcessor,
+    Option<serde_json::Value>,
+)> {
+    let dtype = spec.dtype.candle();
     let base = match &spec.base_adapter {
         Some(dir) => Some(base_spec(dir, spec)?),
         None => None,
     };
-    let (model, tokenizer, mut processor) = match spec.preset.as_str() {
-        "tiny" => {
-            let tok = tiny_tokenizer()?;
-            let cfg = tiny_config_for(&tok)?;
+    let saved = match saved {
+        Some(dir) => saved_base(dir, spec)?,
+        None => None,
+    };
+    let (model, tokenizer, mut processor, base_config) = match spec.preset {
+        Preset::Tiny => {
+            let (tok, cfg_value) = match saved {
+                Some((tok, Some(v))) => (tok, v),
+                _ => {
+                    let tok = tiny_tokenizer()?;
+                    let v = tiny_config_value(&tok)?;
+                    (tok, v)
+                }
+            };
+            let cfg = Config::from_value(&cfg_value).context("the tiny base config")?;
             // A domain base was pretrained from the random weights of its own seed and init.
             let (seed, init) = match &base {
-                Some(b) => (b.seed, b.init.as_str()),
-                None => (spec.seed, spec.init.as_str()),
+                Some(b) => (b.seed, b.init),
+                None => (spec.seed, spec.init),
             };
-            let init = match init {
-                "fan_in" => RandomInit::FanIn,
-                "hf" => RandomInit::Std(0.02),
-                other => bail!("model init {other:?} is not one of fan_in, hf"),
-            };
-            let model = Qwen25VL::random_init(&cfg, seed, init, dtype, device)?;
-            (model, tok, ImageProcessor::default())
+            let model = Qwen25VL::random_init(&cfg, seed, init.random_init(), dtype, device)?;
+            (model, tok, ImageProcessor::default(), Some(cfg_value))
         }
-        "dir" => {
+        Preset::Dir => {
             let dir = spec
                 .model_dir
                 .as_ref()
                 .context("preset `dir` needs model_dir")?;
             let model = Qwen25VL::load(dir, dtype, device)?;
-            let tok = QwenTokenizer::from_model_dir(dir)?;
+            let tok = match saved {
+                Some((tok, _)) => tok,
+                None => QwenTokenizer::from_model_dir(dir)?,
+            };
             let pp = dir.join("preprocessor_config.json");
             let proc = if pp.exists() {
                 ImageProcessor::from_json_file(&pp)?
             } else {
                 ImageProcessor::default()
             };
-            (model, tok, proc)
+            (model, tok, proc, None)
         }
-        other => bail!("model preset {other:?} is not one of tiny, dir"),
     };
     let mut model = model;
     if let Some(dir) = &spec.base_adapter {
@@ -328,7 +441,7 @@ fn base_model(
     }
     processor.max_pixels = spec.image_side * spec.image_side;
     processor.min_pixels = processor.min_pixels.min(processor.max_pixels);
-    Ok((model, tokenizer, processor))
+    Ok((model, tokenizer, processor, base_config))
 }
 
 /// The spec a domain base was pretrained with; its preset must be `spec`'s.
@@ -344,7 +457,7 @@ fn base_spec(dir: &Path, spec: &ModelSpec) -> Result<ModelSpec> {
         serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
     if base.preset != spec.preset {
         bail!(
-            "model.base_adapter {} was pretrained on preset {:?}, not {:?}",
+            "model.base_adapter {} was pretrained on preset {}, not {}",
             dir.display(),
             base.preset,
             spec.preset
@@ -395,48 +508,6 @@ fn merge_base_adapter(model: &mut Qwen25VL, dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Vocabulary of the `tiny` preset's tokenizer (before the FantasyVLN extension).
-pub const TINY_VOCAB: usize = 1024;
-
-/// The `tiny` preset's tokenizer: a byte-level BPE of [`TINY_VOCAB`] ids trained (deterministically,
-/// once per process) on LH-VLN-style instructions plus the navigation prompt itself, so the fixed
-/// prompt text costs few tokens and a CPU step stays cheap. The 600-id tokenizer of the parity
-/// fixtures would spend ~450 tokens on the same prompt.
-pub fn tiny_tokenizer() -> Result<QwenTokenizer> {
-    static TOK: std::sync::OnceLock<std::result::Result<QwenTokenizer, String>> =
-        std::sync::OnceLock::new();
-    TOK.get_or_init(|| {
-        let build = || -> Result<QwenTokenizer> {
-            let rooms = include_str!("../../housesim/data/room_objects.json");
-            let mut corpus = qwen25vl::tokenizer::tiny_corpus(rooms, 4000, 0)?;
-            let mut prompts = Vec::new();
-            for mode in crate::Mode::ALL {
-                for stops in 0..5 {
-                    for history in [0, 1, 5, 20] {
-                        let input = crate::PromptInput {
-                            instruction: "",
-                            history_count: history,
-                            stop_count: stops,
-                            window_size: 5,
-                        };
-                        prompts.push(
-                            crate::build_user_prompt(mode, &input).replace(IMAGE_PLACEHOLDER, " "),
-                        );
-                    }
-                }
-            }
-            // The prompt is a small share of the corpus; repeat it so its phrases get merges.
-            for _ in 0..10 {
-                corpus.extend(prompts.iter().cloned());
-            }
-            qwen25vl::tokenizer::train_tiny_bpe(&corpus, TINY_VOCAB)
-        };
-        build().map_err(|e| format!("{e:#}"))
-    })
-    .clone()
-    .map_err(|e| anyhow::anyhow!("training the tiny tokenizer: {e}"))
-}
-
 fn add_row_noise(vocab: &ExtendedVocab, std: f64, seed: u64) -> Result<()> {
     use rand::SeedableRng;
     use rand_distr::Distribution;
@@ -461,9 +532,12 @@ fn add_row_noise(vocab: &ExtendedVocab, std: f64, seed: u64) -> Result<()> {
 impl NavModel {
     /// A fresh policy: the base model, the vocabulary extended (new rows at the mean of the old
     /// ones) and fresh LoRA adapters on the language model.
+    ///
+    /// A domain base (`spec.base_adapter`) that holds its tokenizer lends it to the new model.
     pub fn new(spec: &ModelSpec, device: &Device) -> Result<NavModel> {
-        let (mut model, mut tokenizer, processor) = base_model(spec, device)?;
-        let ext = extend_tokenizer(&mut tokenizer)?;
+        let (mut model, mut tokenizer, processor, base_config) =
+            base_model(spec, device, spec.base_adapter.as_deref())?;
+        let (ext, tokens) = extend_tokenizer(&mut tokenizer)?;
         let vocab = ExtendedVocab::extend(&mut model, &ext)?;
         if spec.new_rows_noise > 0.0 {
             add_row_noise(&vocab, spec.new_rows_noise, spec.seed)?;
@@ -471,57 +545,52 @@ impl NavModel {
         }
         // Per-layer seeds: the language-model adapters do not depend on `lora_vision`.
         apply_lora(model.linears_mut(), &spec.lora(), spec.seed)?;
-        Ok(NavModel::assemble(
-            spec.clone(),
-            model,
-            vocab,
-            ext.tokens,
-            tokenizer,
-            processor,
-        ))
-    }
-
-    fn assemble(
-        spec: ModelSpec,
-        model: Qwen25VL,
-        vocab: ExtendedVocab,
-        tokens: FantasyTokens,
-        tokenizer: QwenTokenizer,
-        processor: ImageProcessor,
-    ) -> NavModel {
-        NavModel {
-            spec,
+        Ok(NavModel {
+            spec: spec.clone(),
             model,
             vocab,
             tokens,
             tokenizer,
             processor,
+            base_config,
             cache: HashMap::new(),
-        }
+        })
     }
 
-    /// Loads a checkpoint directory written by [`NavModel::save`].
+    /// Loads a checkpoint directory written by [`NavModel::save`]: its tokenizer and base
+    /// architecture when it holds them (older directories: the preset's).
     pub fn load(dir: &Path, device: &Device) -> Result<NavModel> {
         let spec_path = dir.join(SPEC_FILE);
         let text = std::fs::read_to_string(&spec_path)
             .with_context(|| format!("reading {}", spec_path.display()))?;
         let spec: ModelSpec = serde_json::from_str(&text)
             .with_context(|| format!("parsing {}", spec_path.display()))?;
-        let (mut model, mut tokenizer, processor) = base_model(&spec, device)?;
-        let ext = extend_tokenizer(&mut tokenizer)?;
+        let (mut model, mut tokenizer, processor, base_config) =
+            base_model(&spec, device, Some(dir))?;
+        let (_, tokens) = extend_tokenizer(&mut tokenizer)?;
         let adapter =
             read_adapter(dir, device).with_context(|| format!("adapter in {}", dir.display()))?;
         let vocab = adapter.load_into(&mut model)?.with_context(|| {
             format!("{}: the adapter has no trainable token rows", dir.display())
         })?;
-        let mut nav = NavModel::assemble(spec, model, vocab, ext.tokens, tokenizer, processor);
+        let mut nav = NavModel {
+            spec,
+            model,
+            vocab,
+            tokens,
+            tokenizer,
+            processor,
+            base_config,
+            cache: HashMap::new(),
+        };
         // A diverged run's weights must not be trained on or evaluated.
         let what = format!("the adapter in {}", dir.display());
         crate::train::guard::ensure_finite_params(&nav.trainable(), &what)?;
         Ok(nav)
     }
 
-    /// Writes the spec and the adapter (PEFT layout) into `dir` (created if needed).
+    /// Writes the spec, the adapter (PEFT layout), the tokenizer and (for `tiny`) the base
+    /// architecture into `dir` (created if needed): everything [`NavModel::load`] needs.
     pub fn save(&mut self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let base = match &self.spec.model_dir {
@@ -537,6 +606,13 @@ impl NavModel {
             &base,
             PeftLayout::Nested,
         )?;
+        self.tokenizer.save(dir.join(TOKENIZER_FILE))?;
+        if let Some(cfg) = &self.base_config {
+            crate::store::write_atomic(
+                &dir.join(BASE_CONFIG_FILE),
+                serde_json::to_string_pretty(cfg)?.as_bytes(),
+            )?;
+        }
         crate::store::write_atomic(
             &dir.join(SPEC_FILE),
             serde_json::to_string_pretty(&self.spec)?.as_bytes(),

@@ -1,10 +1,11 @@
-//! `fantasyvln pretrain`: domain pretraining of the `tiny` base, so that navigation fine-tuning
-//! starts from a model that already sees, as the paper's starts from Qwen2.5-VL.
+//! Domain pretraining of the `tiny` base, so that navigation fine-tuning starts from a model
+//! that already sees, as the paper's starts from Qwen2.5-VL.
 //!
-//! The data are perception questions about rendered views of simulator houses
-//! ([`housesim::perception`]), never navigation: "What do you see?" (each view's objects with
-//! their distance) and "Where is the bed?" (the view that shows it most and how far, or that
-//! none does). The houses come from their own seed namespace, not from any `sim gen` dataset.
+//! The data are perception questions about views, never navigation: "What do you see?" (each
+//! view's objects with their distance) and "Where is the bed?" (the view that shows it most and
+//! how far, or that none does). The views and what they show come from a
+//! [`PerceptionSource`] (the `pretrain` crate draws them from simulator houses); this module is
+//! the method: the questions, the run loop, the held-out scores.
 //! LoRA covers every linear layer of the language model and of the vision tower, and the
 //! `lm_head` rows are trained in full; the result (`OUT/base`, the PEFT layout with the head
 //! rows as trainable tokens) is what [`ModelSpec::base_adapter`] merges into the random-init
@@ -17,8 +18,6 @@ use std::time::Instant;
 
 use anyhow::{ensure, Context, Result};
 use candle_core::{Device, Tensor};
-use housesim::perception::{perception_samples, PerceptionPlan, PerceptionSample};
-use housesim::Preset;
 use image::RgbImage;
 use qwen25vl::vocab::TokenRows;
 use qwen25vl::Grid;
@@ -40,26 +39,69 @@ use crate::train::trainer::{
 pub const VIEWS_LINE: &str =
     "# Your current observations are left side: <image>, front side: <image>, right side: <image>";
 
-/// The three view names, in [`PerceptionSample::views`] order.
+/// The three view names, in [`ViewSample::views`] order.
 const SIDES: [&str; 3] = ["left", "front", "right"];
 
-/// Everything a pretraining run depends on (written to `OUT/pretrain.json`; a resume must match).
+/// One object a view shows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Seen {
+    /// Its category (the word the answers use).
+    pub category: String,
+    /// Pixels it covers in the view (the view that shows an object most is where it is).
+    pub pixels: u32,
+    /// Nearest visible distance (m).
+    pub distance: f32,
+}
+
+/// The three views at one pose and what each shows: one unit of perception data.
+#[derive(Debug, Clone)]
+pub struct ViewSample {
+    /// Left, front, right views (all of one size).
+    pub views: [RgbImage; 3],
+    /// Per view, the objects it shows, most pixels first.
+    pub seen: [Vec<Seen>; 3],
+}
+
+/// Where the views of a pretraining run come from (a simulator, a labelled image set).
+pub trait PerceptionSource {
+    /// The training samples, or (`heldout`) samples of other scenes to score on at the end.
+    /// The result must depend only on the source's settings.
+    fn samples(&self, heldout: bool) -> Result<Vec<ViewSample>>;
+    /// Whether there are held-out samples to score on at the end.
+    fn has_heldout(&self) -> bool;
+    /// The source's settings: a JSON object written beside the method's
+    /// ([`PretrainConfig`]) into the run's `pretrain.json`, that a resume must match.
+    fn settings(&self) -> Result<serde_json::Value>;
+}
+
+/// The run record of `pretrain.json`: the method's settings and the source's, in one object.
+pub fn run_record(
+    cfg: &PretrainConfig,
+    source: &dyn PerceptionSource,
+) -> Result<serde_json::Value> {
+    let mut record = serde_json::to_value(cfg)?;
+    let map = record
+        .as_object_mut()
+        .context("the pretraining config is an object")?;
+    let settings = source.settings()?;
+    let extra = settings
+        .as_object()
+        .context("a perception source's settings must be a JSON object")?;
+    for (k, v) in extra {
+        ensure!(
+            map.insert(k.clone(), v.clone()).is_none(),
+            "the perception source's setting {k:?} is also a method setting"
+        );
+    }
+    Ok(record)
+}
+
+/// The method's settings of a pretraining run (what the data are is the source's business).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct PretrainConfig {
     /// The network (`tiny`; `lora_vision` on, no `base_adapter`).
     pub model: ModelSpec,
-    /// House preset of the perception houses.
-    pub preset: String,
-    /// Training houses.
-    pub houses: usize,
-    /// Held-out houses (another seed), scored at the end.
-    pub heldout_houses: usize,
-    /// Poses per house.
-    pub poses_per_house: usize,
-    /// Rendered view side (pixels) before the processor's resize to `model.image_side`.
-    pub view_size: u32,
-    /// Seed of the houses, poses, questions and data order.
+    /// Seed of the questions and data order.
     pub seed: u64,
     /// Iterations.
     pub steps: usize,
@@ -86,11 +128,6 @@ impl Default for PretrainConfig {
                 lora_vision: true,
                 ..ModelSpec::tiny(0)
             },
-            preset: "arena".into(),
-            houses: 200,
-            heldout_houses: 20,
-            poses_per_house: 24,
-            view_size: 112,
             seed: 0,
             steps: 3000,
             batch_size: 16,
@@ -107,10 +144,9 @@ impl Default for PretrainConfig {
 impl PretrainConfig {
     /// Checks the values.
     pub fn validate(&self) -> Result<()> {
-        self.preset().context("preset")?;
         ensure!(
-            self.model.preset == "tiny",
-            "pretraining is for the tiny preset (model.preset {:?})",
+            self.model.preset == crate::navmodel::Preset::Tiny,
+            "pretraining is for the tiny preset (model.preset {})",
             self.model.preset
         );
         ensure!(
@@ -121,19 +157,6 @@ impl PretrainConfig {
             self.model.lora_vision,
             "pretraining trains the vision tower: set model.lora_vision"
         );
-        for (field, value) in [
-            ("houses", self.houses),
-            ("heldout_houses", self.heldout_houses),
-            ("poses_per_house", self.poses_per_house),
-        ] {
-            ensure!(
-                value <= housesim::dataset::MAX_SCENES,
-                "{field} = {value} is out of range (at most {})",
-                housesim::dataset::MAX_SCENES
-            );
-        }
-        ensure!(self.houses > 0, "houses must be > 0");
-        ensure!(self.poses_per_house > 0, "poses_per_house must be > 0");
         ensure!(self.steps > 0, "steps must be > 0");
         ensure!(self.batch_size > 0, "batch_size must be > 0");
         ensure!(
@@ -145,8 +168,6 @@ impl PretrainConfig {
             (0.0..1.0).contains(&self.warmup_ratio),
             "warmup_ratio must be in [0, 1)"
         );
-        ensure!(self.view_size >= 28, "view_size must be >= 28");
-        housesim::scene::check_view_size(self.view_size, "view_size")?;
         self.model.validate()?;
         crate::train::bounds::finite_in("weight_decay", self.weight_decay, 0.0, 1e3)?;
         crate::train::bounds::finite_in("max_grad_norm", self.max_grad_norm, 0.0, f64::MAX)?;
@@ -156,30 +177,6 @@ impl PretrainConfig {
             self.batch_size
         );
         Ok(())
-    }
-
-    fn preset(&self) -> Result<Preset> {
-        self.preset.parse()
-    }
-
-    fn plan(&self, heldout: bool) -> Result<PerceptionPlan> {
-        Ok(PerceptionPlan {
-            preset: self.preset()?,
-            // Held-out houses: a seed no training run of this config uses.
-            seed: if heldout {
-                self.seed ^ 0x6865_6c64_6f75_7400
-            } else {
-                self.seed
-            },
-            houses: if heldout {
-                self.heldout_houses
-            } else {
-                self.houses
-            },
-            poses_per_house: self.poses_per_house,
-            size: self.view_size,
-            ..PerceptionPlan::default()
-        })
     }
 }
 
@@ -211,11 +208,7 @@ fn metres(d: f32) -> String {
 
 /// The two questions of a sample: a description, and where one category is (half the time one
 /// the views show, otherwise any of `categories`).
-pub fn questions(
-    s: &PerceptionSample,
-    categories: &[String],
-    rng: &mut ChaCha8Rng,
-) -> [Question; 2] {
+pub fn questions(s: &ViewSample, categories: &[String], rng: &mut ChaCha8Rng) -> [Question; 2] {
     let describe = SIDES
         .iter()
         .zip(&s.seen)
@@ -290,25 +283,25 @@ struct Item {
     targets: Vec<u32>,
 }
 
-/// The samples of a plan and their questions, encoded.
+/// The samples of a source and their questions, encoded.
 struct QaSet {
-    samples: Vec<PerceptionSample>,
+    samples: Vec<ViewSample>,
     items: Vec<Item>,
     grids: Vec<Grid>,
 }
 
-fn qa_set(nav: &NavModel, plan: &PerceptionPlan, seed: u64) -> Result<QaSet> {
-    let samples = perception_samples(plan);
-    ensure!(
-        !samples.is_empty(),
-        "the plan drew no samples (houses {}, poses {})",
-        plan.houses,
-        plan.poses_per_house
-    );
+fn qa_set(nav: &NavModel, samples: Vec<ViewSample>, seed: u64) -> Result<QaSet> {
+    ensure!(!samples.is_empty(), "the perception source gave no samples");
     // Every view has the same size, hence the same grid.
-    let (h, w) = nav
-        .processor
-        .smart_resize(plan.size as usize, plan.size as usize)?;
+    let (w0, h0) = samples[0].views[0].dimensions();
+    ensure!(
+        samples
+            .iter()
+            .flat_map(|s| &s.views)
+            .all(|v| v.dimensions() == (w0, h0)),
+        "the perception views are not all {w0}x{h0}"
+    );
+    let (h, w) = nav.processor.smart_resize(h0 as usize, w0 as usize)?;
     let p = nav.processor.patch_size;
     let grids = vec![[1, h / p, w / p]; 3];
     let mut categories: Vec<String> = samples
@@ -319,8 +312,8 @@ fn qa_set(nav: &NavModel, plan: &PerceptionPlan, seed: u64) -> Result<QaSet> {
     categories.dedup();
     ensure!(
         !categories.is_empty(),
-        "no view of the {} houses shows an object: nothing to ask about",
-        plan.houses
+        "no view of the {} samples shows an object: nothing to ask about",
+        samples.len()
     );
     let mut items = Vec::with_capacity(2 * samples.len());
     for (i, s) in samples.iter().enumerate() {
@@ -435,7 +428,7 @@ pub struct PretrainRecord {
     pub samples_per_s: f64,
 }
 
-/// Teacher-forced scores on the held-out houses (`OUT/heldout.json`).
+/// Teacher-forced scores on the held-out samples (`OUT/heldout.json`).
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct HeldoutScore {
     /// Questions scored.
@@ -466,16 +459,23 @@ pub struct PretrainReport {
     pub final_loss: f64,
     /// The base directory (`OUT/base`) to name in `model.base_adapter`.
     pub base_dir: PathBuf,
-    /// Held-out scores (when `heldout_houses > 0`).
+    /// Held-out scores (when the source has held-out samples).
     pub heldout: Option<HeldoutScore>,
 }
 
 /// The config file of a run directory.
 const CONFIG_FILE: &str = "pretrain.json";
 
-/// Runs (or, with `run.resume`, continues) a pretraining run under `out`.
-pub fn pretrain(cfg: &PretrainConfig, out: &Path, run: RunOptions) -> Result<PretrainReport> {
+/// Runs (or, with `run.resume`, continues) a pretraining run under `out` on the views of
+/// `source`.
+pub fn pretrain(
+    cfg: &PretrainConfig,
+    source: &dyn PerceptionSource,
+    out: &Path,
+    run: RunOptions,
+) -> Result<PretrainReport> {
     cfg.validate()?;
+    let record = run_record(cfg, source)?;
     let device = device(&cfg.device)?;
     let _lock = crate::train::rundir::lock(out, "pretrain")?;
     let cfg_path = out.join(CONFIG_FILE);
@@ -488,10 +488,10 @@ pub fn pretrain(cfg: &PretrainConfig, out: &Path, run: RunOptions) -> Result<Pre
     if latest.is_some() {
         let text = std::fs::read_to_string(&cfg_path)
             .with_context(|| format!("reading {}", cfg_path.display()))?;
-        let before: PretrainConfig = serde_json::from_str(&text)
+        let before: serde_json::Value = serde_json::from_str(&text)
             .with_context(|| format!("parsing {}", cfg_path.display()))?;
         ensure!(
-            before == *cfg,
+            before == record,
             "{} holds a run with other settings than these: choose another --out",
             out.display()
         );
@@ -501,7 +501,7 @@ pub fn pretrain(cfg: &PretrainConfig, out: &Path, run: RunOptions) -> Result<Pre
             out.display()
         );
     }
-    write_atomic(&cfg_path, serde_json::to_string_pretty(cfg)?.as_bytes())?;
+    write_atomic(&cfg_path, serde_json::to_string_pretty(&record)?.as_bytes())?;
 
     let resumed = latest.is_some();
     let (mut nav, mut state, opt_state) = match latest {
@@ -542,7 +542,7 @@ pub fn pretrain(cfg: &PretrainConfig, out: &Path, run: RunOptions) -> Result<Pre
     let metrics_path = out.join("metrics.jsonl");
     truncate_metrics(&metrics_path, state.step)?;
 
-    let set = qa_set(&nav, &cfg.plan(false)?, cfg.seed)?;
+    let set = qa_set(&nav, source.samples(false)?, cfg.seed)?;
     let order = EpochOrder {
         n: set.items.len(),
         seed: cfg.seed,
@@ -604,8 +604,8 @@ pub fn pretrain(cfg: &PretrainConfig, out: &Path, run: RunOptions) -> Result<Pre
     let mut heldout = None;
     if state.step == cfg.steps {
         nav.save(&base_dir)?;
-        if cfg.heldout_houses > 0 {
-            let score = score_heldout(&mut nav, cfg, &device)?;
+        if source.has_heldout() {
+            let score = score_heldout(&mut nav, cfg, source, &device)?;
             write_atomic(
                 &out.join("heldout.json"),
                 serde_json::to_string_pretty(&score)?.as_bytes(),
@@ -622,13 +622,14 @@ pub fn pretrain(cfg: &PretrainConfig, out: &Path, run: RunOptions) -> Result<Pre
     })
 }
 
-/// Teacher-forced scores of `nav` on the config's held-out houses.
+/// Teacher-forced scores of `nav` on the source's held-out samples.
 pub fn score_heldout(
     nav: &mut NavModel,
     cfg: &PretrainConfig,
+    source: &dyn PerceptionSource,
     device: &Device,
 ) -> Result<HeldoutScore> {
-    let set = qa_set(nav, &cfg.plan(true)?, cfg.seed ^ 1)?;
+    let set = qa_set(nav, source.samples(true)?, cfg.seed ^ 1)?;
     let (mut loss, mut correct, mut tokens) = (0.0, 0, 0);
     let mut exact = [(0usize, 0usize); 2];
     let mut side = (0usize, 0usize);
@@ -669,7 +670,6 @@ pub fn score_heldout(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use housesim::perception::Seen;
 
     fn seen(category: &str, pixels: u32, distance: f32) -> Seen {
         Seen {
@@ -682,13 +682,7 @@ mod tests {
     /// The answers say what each view shows, and where the asked object is seen most.
     #[test]
     fn answers_describe_the_views_and_locate_the_target() {
-        let s = PerceptionSample {
-            house_seed: 0,
-            state: housesim::motion::AgentState {
-                x: 0.0,
-                z: 0.0,
-                yaw: 180,
-            },
+        let s = ViewSample {
             views: Default::default(),
             seen: [
                 vec![seen("bed", 300, 2.26), seen("plant", 40, 3.1)],

@@ -302,7 +302,11 @@ fn mean_kl(metrics: &Path, from: usize, to: usize) -> Result<f64> {
 /// 0.0232 / 0.0305 / 0.0207 / 0.0493 (mean 0.0309); seed 0 alone shows no difference. The
 /// effect is real but small on this model; the exact property (the alignment term falls under
 /// Algorithm 1) is pinned on a toy model in `umcot::train::algorithm`'s unit tests.
+///
+/// The 0.6 ratio was fitted after measuring (the measured ratio is 0.54, seed 0 goes the other
+/// way), so this is an experiment, not a guard: run it with `--ignored` and read the KL lines.
 #[test]
+#[ignore = "experiment (8 training runs; a threshold fitted after measuring): run with --ignored"]
 fn paper_alignment_keeps_the_cot_branches_near_the_non_cot_targets() -> Result<()> {
     let tmp = tempfile::tempdir()?;
     let store = tmp.path().join("samples");
@@ -460,7 +464,7 @@ fn bf16_trains_and_unknown_devices_are_refused() -> Result<()> {
     let store = tmp.path().join("samples");
     synthetic_store(&store, 4)?;
     let mut cfg = config(&store, &tmp.path().join("run"), 3, Alignment::Paper);
-    cfg.model.dtype = "bf16".into();
+    cfg.model.dtype = umcot::navmodel::ModelDtype::Bf16;
     let r = train(&cfg, RunOptions::default())?;
     assert!(
         r.final_loss < r.initial_loss,

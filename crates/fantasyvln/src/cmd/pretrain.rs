@@ -4,7 +4,8 @@
 
 use std::path::PathBuf;
 
-use umcot::pretrain::{pretrain, PretrainConfig};
+use pretrain::{pretrain, Config, HouseViews};
+use umcot::pretrain::PretrainConfig;
 use umcot::train::RunOptions;
 
 /// Arguments of `fantasyvln pretrain`.
@@ -20,13 +21,13 @@ pub struct Args {
     #[arg(long, default_value = "arena")]
     preset: String,
     /// Training houses.
-    #[arg(long, default_value_t = PretrainConfig::default().houses)]
+    #[arg(long, default_value_t = HouseViews::default().houses)]
     houses: usize,
     /// Held-out houses scored at the end (0: none).
-    #[arg(long, default_value_t = PretrainConfig::default().heldout_houses)]
+    #[arg(long, default_value_t = HouseViews::default().heldout_houses)]
     heldout_houses: usize,
     /// Poses per house (half of them face an object within 2 m).
-    #[arg(long, default_value_t = PretrainConfig::default().poses_per_house)]
+    #[arg(long, default_value_t = HouseViews::default().poses_per_house)]
     poses_per_house: usize,
     /// Views are resized to at most this side squared before the vision tower (multiple of 28).
     #[arg(long, default_value_t = PretrainConfig::default().model.image_side)]
@@ -54,22 +55,27 @@ pub struct Args {
 /// Runs `fantasyvln pretrain`.
 pub fn run(args: Args) -> anyhow::Result<i32> {
     let base = PretrainConfig::default();
-    let cfg = PretrainConfig {
-        model: umcot::navmodel::ModelSpec {
+    let cfg = Config {
+        method: PretrainConfig {
+            model: umcot::navmodel::ModelSpec {
+                seed: args.seed,
+                image_side: args.image_side,
+                ..base.model
+            },
             seed: args.seed,
-            image_side: args.image_side,
-            ..base.model
+            steps: args.steps,
+            batch_size: args.batch_size,
+            lr: args.lr,
+            checkpoint_every: args.checkpoint_every,
+            ..base
         },
-        preset: args.preset,
-        houses: args.houses,
-        heldout_houses: args.heldout_houses,
-        poses_per_house: args.poses_per_house,
-        seed: args.seed,
-        steps: args.steps,
-        batch_size: args.batch_size,
-        lr: args.lr,
-        checkpoint_every: args.checkpoint_every,
-        ..base
+        houses: HouseViews {
+            preset: args.preset,
+            houses: args.houses,
+            heldout_houses: args.heldout_houses,
+            poses_per_house: args.poses_per_house,
+            ..HouseViews::default()
+        },
     };
     let report = pretrain(
         &cfg,

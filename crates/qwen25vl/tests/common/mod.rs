@@ -27,3 +27,57 @@ pub fn own_fixtures() -> Vec<PathBuf> {
     v.sort();
     v
 }
+
+/// The named tokens of the tests' vocabulary extension, shaped like a method's (these are
+/// FantasyVLN's, whose list `umcot::vocab` owns; here they are only test data).
+pub const NAMED_TOKENS: [&str; 15] = [
+    "<|stop|>",
+    "<|forward|>",
+    "<|left|>",
+    "<|right|>",
+    "<|NAV|>",
+    "<think>",
+    "</think>",
+    "<var>",
+    "</var>",
+    "<answer>",
+    "</answer>",
+    "<textual_think>",
+    "<visual_think>",
+    "<no_textual_think>",
+    "<no_visual_think>",
+];
+
+/// Code tokens `<|0|>`..`<|4096|>` of the tests' extension.
+pub const CODE_TOKENS: usize = 4097;
+
+/// The tests' extension: [`NAMED_TOKENS`] then `<|0|>`..`<|4096|>` (4112 tokens: on the tiny
+/// tokenizer ids 600..=4711, `<|k|>` = 615 + k).
+pub fn added_tokens() -> Vec<String> {
+    let mut v: Vec<String> = NAMED_TOKENS.iter().map(|s| s.to_string()).collect();
+    v.extend((0..CODE_TOKENS).map(|k| format!("<|{k}|>")));
+    v
+}
+
+/// The id of the `k`-th added token (in [`added_tokens`] order) on the tiny tokenizer.
+pub fn added_id(k: usize) -> u32 {
+    600 + k as u32
+}
+
+/// A seeded `N(0, std²)` f32 tensor on the CPU (candle's `Tensor::randn` draws from an
+/// unseeded generator: a failure could not be replayed).
+pub fn randn<S: Into<candle_core::Shape>>(
+    std: f64,
+    shape: S,
+    seed: u64,
+) -> candle_core::Result<candle_core::Tensor> {
+    use rand::SeedableRng;
+    use rand_distr::Distribution;
+    let shape = shape.into();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let normal = rand_distr::Normal::new(0.0f32, std as f32).expect("std >= 0");
+    let v: Vec<f32> = (0..shape.elem_count())
+        .map(|_| normal.sample(&mut rng))
+        .collect();
+    candle_core::Tensor::from_vec(v, shape, &candle_core::Device::Cpu)
+}

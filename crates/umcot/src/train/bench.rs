@@ -6,10 +6,11 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use crate::vocab::fantasy_token_list;
 use anyhow::{ensure, Context, Result};
 use candle_core::{Device, Tensor};
 use qwen25vl::lora::{apply_lora, LoraConfig};
-use qwen25vl::vocab::{fantasy_token_list, ExtendedVocab, TokenRows};
+use qwen25vl::vocab::{ExtendedVocab, TokenRows};
 use qwen25vl::weights::RandomInit;
 use qwen25vl::{Config, ForwardInput, ForwardMode, Qwen25VL};
 use rand::{Rng, SeedableRng};

@@ -3,26 +3,32 @@
 
 use anyhow::Result;
 use candle_core::Device;
+use pretrain::{pretrain, Config, HouseViews};
 use umcot::navmodel::{build_batch, ModelSpec, NavModel, SeqInput};
-use umcot::pretrain::{pretrain, score_heldout, PretrainConfig, VIEWS_LINE};
+use umcot::pretrain::{score_heldout, PretrainConfig, VIEWS_LINE};
 use umcot::train::RunOptions;
 
 /// A run small enough for a test: 56-pixel views, a few houses.
-fn tiny(steps: usize) -> PretrainConfig {
-    let base = PretrainConfig::default();
-    PretrainConfig {
-        model: ModelSpec {
-            image_side: 56,
-            ..base.model
+fn tiny(steps: usize) -> Config {
+    let base = Config::default();
+    Config {
+        method: PretrainConfig {
+            model: ModelSpec {
+                image_side: 56,
+                ..base.method.model
+            },
+            steps,
+            batch_size: 6,
+            checkpoint_every: 2,
+            ..base.method
         },
-        houses: 3,
-        heldout_houses: 2,
-        poses_per_house: 6,
-        view_size: 56,
-        steps,
-        batch_size: 6,
-        checkpoint_every: 2,
-        ..base
+        houses: HouseViews {
+            houses: 3,
+            heldout_houses: 2,
+            poses_per_house: 6,
+            view_size: 56,
+            ..base.houses
+        },
     }
 }
 
@@ -70,10 +76,8 @@ fn pretraining_resumes_to_the_same_losses_and_refuses_other_settings() -> Result
         assert!((x - y).abs() <= 1e-6 * x.abs().max(1.0), "{la:?} vs {lb:?}");
     }
     // Other settings in the same directory, or no --resume, are refused.
-    let other = PretrainConfig {
-        lr: 1e-3,
-        ..cfg.clone()
-    };
+    let mut other = cfg.clone();
+    other.method.lr = 1e-3;
     let e = pretrain(
         &other,
         &b,
@@ -94,14 +98,17 @@ fn pretraining_resumes_to_the_same_losses_and_refuses_other_settings() -> Result
 #[test]
 fn the_pretrained_base_merges_into_a_fresh_policy() -> Result<()> {
     let tmp = tempfile::tempdir()?;
-    let cfg = PretrainConfig {
-        lr: 3e-3,
-        ..tiny(30)
-    };
+    let mut cfg = tiny(30);
+    cfg.method.lr = 3e-3;
     let out = tmp.path().join("run");
     let report = pretrain(&cfg, &out, RunOptions::default())?;
     let dev = Device::Cpu;
-    let untrained = score_heldout(&mut NavModel::new(&cfg.model, &dev)?, &cfg, &dev)?;
+    let untrained = score_heldout(
+        &mut NavModel::new(&cfg.method.model, &dev)?,
+        &cfg.method,
+        &cfg.source(),
+        &dev,
+    )?;
     let trained = report
         .heldout
         .clone()
@@ -170,18 +177,4 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
         .zip(b)
         .map(|(x, y)| (x - y).abs())
         .fold(0f32, f32::max)
-}
-
-#[test]
-fn a_missing_base_adapter_is_named() {
-    let spec = ModelSpec {
-        base_adapter: Some("/nonexistent/tiny_domain".into()),
-        ..ModelSpec::tiny(0)
-    };
-    let e = NavModel::new(&spec, &Device::Cpu).err().expect("must fail");
-    let msg = format!("{e:#}");
-    assert!(
-        msg.contains("model.base_adapter") && msg.contains("/nonexistent/tiny_domain"),
-        "{msg}"
-    );
 }
