@@ -10,6 +10,7 @@ pub mod interval;
 pub mod metrics;
 pub mod remote;
 pub mod results;
+pub mod rooms;
 
 pub use env::{Action, Agent, Env, Observation, Pose, Privileged, Views};
 pub use episode::{Episode, EpisodeKind, Robot, Target};
