@@ -6,7 +6,7 @@
 //! of a composition (RMSNorm is six, RoPE five) adds a node whose gradient is allocated,
 //! zeroed and summed. Each op here is one node whose backward computes only the gradients
 //! that training uses (the frozen weights, norms and rotary tables are held by the op, not
-//! passed as tensors), on slices through `gemm` and the vectorised [`crate::kernels::exp`].
+//! passed as tensors), on slices through `gemm` and the vectorised [`crate::kernels::exp_in_place`].
 //!
 //! [`enabled`] says when they apply (CPU, f32, `FANTASYVLN_FUSED` not `off`); elsewhere the
 //! callers keep the composed candle ops, which the tests compare these against.

@@ -182,11 +182,6 @@ pub fn exp_in_place(xs: &mut [f32]) {
     exp_slice_body(xs)
 }
 
-/// `e^x` of one value, the same function as [`exp_in_place`].
-pub fn exp(x: f32) -> f32 {
-    exp_one(x)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -215,12 +210,6 @@ mod tests {
         assert_eq!(edge[3], f32::INFINITY);
         assert!(edge[4].is_nan());
         assert!((edge[5] as f64 / 88f64.exp() - 1.0).abs() < 1e-6);
-        // The scalar and the slice forms agree bit for bit.
-        assert_eq!(exp(-3.25).to_bits(), {
-            let mut v = [-3.25f32];
-            exp_in_place(&mut v);
-            v[0].to_bits()
-        });
     }
 
     /// The strided product against a naive triple loop, with transposed operands, `beta` and

@@ -347,25 +347,14 @@ fn ensure_var_samples(
     k: usize,
     say: &dyn Fn(String),
 ) -> anyhow::Result<()> {
-    let done = umcot::SampleStore::open(samples)
-        .map(|s| s.manifest().complete)
-        .unwrap_or(false);
-    if done {
-        return Ok(());
-    }
-    say(format!(
-        "preparing UM-CoT samples with V-CoT scales 1..{k} into {}",
-        samples.display()
-    ));
-    let mut opts = umcot::prepare::PrepareOptions::new(data, Split::Train, samples);
-    opts.image_size = 112;
-    opts.seed = plan.seed;
-    opts.progress = true;
-    opts.limit = plan.train_trajectories;
-    opts.scales = VarScales((1..=k).collect());
-    let annotator = umcot::annotate::template::TemplateAnnotator { seed: plan.seed };
-    umcot::prepare::run(&opts, Some(&annotator), plan.vqvae)?;
-    Ok(())
+    super::quickstart::ensure_samples(
+        data,
+        samples,
+        plan,
+        Some(VarScales((1..=k).collect())),
+        true,
+        say,
+    )
 }
 
 /// Mean of the last `n` values (or of all when fewer).

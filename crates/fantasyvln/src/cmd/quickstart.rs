@@ -282,15 +282,7 @@ impl DataPlan<'_> {
             self.preset,
             say,
         )?;
-        ensure_samples(
-            data,
-            samples,
-            self.seed,
-            self.vqvae,
-            self.train_trajectories,
-            progress,
-            say,
-        )
+        ensure_samples(data, samples, self, None, progress, say)
     }
 }
 
@@ -340,15 +332,13 @@ pub fn ensure_dataset(
     Ok(())
 }
 
-/// Prepares the train split's UM-CoT samples (template annotator, the VAR tokenizer `encoder`,
-/// 112-px images; the first `limit` trajectories) into `samples` unless a complete store is
-/// there; an interrupted run resumes.
+/// Prepares the train split's UM-CoT samples (template annotator, `plan`'s VAR tokenizer, seed
+/// and trajectory limit, 112-px images; V-CoT tokens of `scales`, or prepare's default) into `samples` unless a complete store is there; an interrupted run resumes.
 pub fn ensure_samples(
     data: &Path,
     samples: &Path,
-    seed: u64,
-    encoder: &umcot::vcot::VqVaeEncoder,
-    limit: Option<usize>,
+    plan: &DataPlan,
+    scales: Option<umcot::vcot::VarScales>,
     progress: bool,
     say: &dyn Fn(String),
 ) -> anyhow::Result<()> {
@@ -358,17 +348,21 @@ pub fn ensure_samples(
     if done {
         return Ok(());
     }
+    let mut opts = umcot::prepare::PrepareOptions::new(data, Split::Train, samples);
+    if let Some(s) = scales {
+        opts.scales = s;
+    }
     say(format!(
-        "preparing UM-CoT samples into {}",
+        "preparing UM-CoT samples (V-CoT scales {:?}) into {}",
+        opts.scales.0,
         samples.display()
     ));
-    let mut opts = umcot::prepare::PrepareOptions::new(data, Split::Train, samples);
     opts.image_size = 112;
-    opts.seed = seed;
+    opts.seed = plan.seed;
     opts.progress = progress;
-    opts.limit = limit;
-    let annotator = umcot::annotate::template::TemplateAnnotator { seed };
-    let rep = umcot::prepare::run(&opts, Some(&annotator), encoder)?;
+    opts.limit = plan.train_trajectories;
+    let annotator = umcot::annotate::template::TemplateAnnotator { seed: plan.seed };
+    let rep = umcot::prepare::run(&opts, Some(&annotator), plan.vqvae)?;
     say(format!(
         "{} samples from {} trajectories",
         rep.samples, rep.trajectories
