@@ -1,12 +1,12 @@
 #!/usr/bin/env python3
-"""PyTorch (transformers, eager attention) side of the qwen25vl CPU benchmark.
+"""PyTorch (transformers, sdpa attention by default) side of the qwen25vl CPU benchmark.
 
 Same shape as `fantasyvln model bench --config DIR --random-init`: 60 text tokens, N images of
 224x224 each as <|vision_start|> + 64 <|image_pad|> + <|vision_end|> + one text token, 60 text
 tokens; random weights; prints vision encode, prefill (vision + LM, last-position logits) and
 greedy generation of 5 tokens, each the median of 3 runs.
 
-Usage: python bench_torch.py --config fixtures/bench_small/config.json --threads 2
+Usage: python bench_torch.py --config fixtures/bench_small/config.json --threads 2 [--attn sdpa|eager]
 """
 import argparse
 import json
@@ -26,6 +26,8 @@ def main():
     ap.add_argument("--text", type=int, default=60)
     ap.add_argument("--new-tokens", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--attn", default="sdpa", choices=["sdpa", "eager"],
+                    help="transformers' attention implementation (sdpa: its default)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -38,7 +40,7 @@ def main():
     tc = {k: raw[k] for k in text_keys}
     ids = {k: raw[k] for k in ["image_token_id", "video_token_id", "vision_start_token_id", "vision_end_token_id"]}
     cfg = Qwen2_5_VLConfig(text_config=tc, vision_config=vc, tie_word_embeddings=raw["tie_word_embeddings"], **ids)
-    model = Qwen2_5_VLForConditionalGeneration._from_config(cfg, attn_implementation="eager", dtype=torch.float32)
+    model = Qwen2_5_VLForConditionalGeneration._from_config(cfg, attn_implementation=args.attn, dtype=torch.float32)
     model.eval()
 
     g = args.image_side // 14
@@ -71,7 +73,7 @@ def main():
         generate = timed(lambda: model.generate(input_ids=input_ids, pixel_values=pv, image_grid_thw=grid,
                                                 mm_token_type_ids=mm, max_new_tokens=args.new_tokens, min_new_tokens=args.new_tokens,
                                                 do_sample=False, eos_token_id=None, pad_token_id=0))
-    print(f"threads            {torch.get_num_threads()}")
+    print(f"threads            {torch.get_num_threads()} (attention {args.attn})")
     print(f"prompt tokens      {len(seq)}")
     print(f"vision encode      {vision:.1f} ms for {args.images} images ({vision / args.images:.1f} ms/image)")
     print(f"prefill            {prefill:.1f} ms (vision + LM, last-position logits)")

@@ -19,8 +19,9 @@ use rayon::prelude::*;
 /// Rows per rayon task of the row-wise ops (enough work to pay for a task).
 const ROWS_PER_TASK: usize = 64;
 
-/// Whether the fused ops serve a differentiable forward on `x`: CPU f32, not switched off by
-/// `FANTASYVLN_FUSED=off` (for A/B measurements and bisecting).
+/// Whether the fused ops serve a forward on `x` (differentiable or inference): CPU f32, not
+/// switched off by `FANTASYVLN_FUSED=off` (for A/B measurements and bisecting). Elsewhere
+/// (CUDA, bf16) the composed candle ops run: the fused kernels are CPU-only.
 pub fn enabled(x: &Tensor) -> bool {
     static OFF: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     let off = *OFF.get_or_init(|| std::env::var("FANTASYVLN_FUSED").is_ok_and(|v| v == "off"));

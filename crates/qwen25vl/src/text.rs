@@ -243,12 +243,14 @@ impl TextModel {
         if spans.is_some() && (pad_mask.is_some() || cache.is_some()) {
             bail!("attention spans cannot be combined with a padding mask or a KV cache");
         }
-        let fused_causal = mode == ForwardMode::Differentiable
-            && pad_mask.is_none()
-            && cache.is_none()
+        let fusable = pad_mask.is_none()
             && x.device().is_cpu()
             && x.dtype() == DType::F32
             && !crate::runtime::composed_attention_forced();
+        let fused_causal = mode == ForwardMode::Differentiable && cache.is_none() && fusable;
+        // Inference without padding (prefill and decode, with or without a cache): the fused
+        // op over causal spans after the cached keys, no mask or score matrix materialised.
+        let fused_cached = mode == ForwardMode::Inference && fusable;
         let causal;
         let spans = match spans {
             Some(s) => Some(s),
@@ -268,9 +270,13 @@ impl TextModel {
         let past = cache.as_ref().map(|c| c.len()).unwrap_or(0);
         // Long causal prompts without padding: attention in query chunks that skip the masked
         // upper triangle (inference only; same numbers, about half the attention work).
-        let chunk = (mode == ForwardMode::Inference && pad_mask.is_none() && l >= 2 * CAUSAL_CHUNK)
+        let chunk = (mode == ForwardMode::Inference
+            && pad_mask.is_none()
+            && !fused_cached
+            && l >= 2 * CAUSAL_CHUNK)
             .then_some(CAUSAL_CHUNK);
-        let mut mask = if l > 1 && chunk.is_none() {
+        let causal_spans = fused_cached.then(|| AttnSpans::causal(b, l, past));
+        let mut mask = if l > 1 && chunk.is_none() && causal_spans.is_none() {
             Some(ops::causal_mask(
                 l,
                 past,
@@ -304,8 +310,11 @@ impl TextModel {
             h = layer.forward(
                 &h,
                 rope,
-                mask.as_ref(),
-                chunk,
+                LayerMask {
+                    mask: mask.as_ref(),
+                    chunk,
+                    spans: causal_spans.as_ref(),
+                },
                 i,
                 cache.as_deref_mut(),
                 self.cfg.rms_norm_eps,
@@ -317,6 +326,16 @@ impl TextModel {
         }
         ops::rms_norm(&h, &self.norm, self.cfg.rms_norm_eps, mode).map_err(Into::into)
     }
+}
+
+/// How a layer's attention (with or without a cache) restricts its keys: an additive `mask`,
+/// query chunks of a causal prompt (`chunk`), or causal `spans` for the fused op (which then
+/// replace both).
+#[derive(Clone, Copy)]
+struct LayerMask<'a> {
+    mask: Option<&'a Tensor>,
+    chunk: Option<usize>,
+    spans: Option<&'a AttnSpans>,
 }
 
 impl DecoderLayer {
@@ -339,7 +358,7 @@ impl DecoderLayer {
         let n = ops::rms_norm(x, &self.post_attention_layernorm, eps, mode)?;
         let g = ops::linear_in(&self.mlp.gate_proj, &n, mode)?;
         let u = ops::linear_in(&self.mlp.up_proj, &n, mode)?;
-        let gu = if mode == ForwardMode::Differentiable && crate::fused::enabled(&g) {
+        let gu = if crate::fused::enabled(&g) {
             crate::fused::swiglu(&g, &u)?
         } else {
             (g.silu()? * u)?
@@ -353,17 +372,14 @@ impl DecoderLayer {
         &self,
         x: &Tensor,
         rope: &RopeTables,
-        mask: Option<&Tensor>,
-        chunk: Option<usize>,
+        mask: LayerMask,
         idx: usize,
         cache: Option<&mut KvCache>,
         eps: f64,
         mode: ForwardMode,
     ) -> Result<Tensor> {
         let n = ops::rms_norm(x, &self.input_layernorm, eps, mode)?;
-        let a = self
-            .self_attn
-            .forward(&n, rope, mask, chunk, idx, cache, mode)?;
+        let a = self.self_attn.forward(&n, rope, mask, idx, cache, mode)?;
         let x = (x + a)?;
         self.mlp_residual(&x, eps, mode)
     }
@@ -379,8 +395,9 @@ impl Attention {
     ) -> Result<(Tensor, Tensor, Tensor)> {
         let (b, l, _) = x.dims3()?;
         let (nh, nkv, hd) = (self.num_heads, self.num_kv_heads, self.head_dim);
-        if mode == ForwardMode::Differentiable && crate::fused::enabled(x) {
-            // One node each: the projection, then rotation and transpose to (b, heads, l, hd).
+        if crate::fused::enabled(x) {
+            // One node each: the projection, then rotation and transpose to (b, heads, l, hd)
+            // (in inference too: no temporaries for the rotation's halves).
             let q = ops::linear_in(&self.q_proj, x, mode)?;
             let k = ops::linear_in(&self.k_proj, x, mode)?;
             let v = ops::linear_in(&self.v_proj, x, mode)?;
@@ -479,8 +496,7 @@ impl Attention {
         &self,
         x: &Tensor,
         rope: &RopeTables,
-        mask: Option<&Tensor>,
-        chunk: Option<usize>,
+        mask: LayerMask,
         idx: usize,
         cache: Option<&mut KvCache>,
         mode: ForwardMode,
@@ -492,6 +508,11 @@ impl Attention {
             Some(c) => c.append(idx, &k, &v)?,
             None => (k, v.contiguous()?),
         };
+        if let Some(spans) = mask.spans {
+            let o = attention::attention_merged(&q, &k, &v, spans, 1.0 / (hd as f64).sqrt())?;
+            return Ok(ops::linear_in(&self.o_proj, &o, mode)?);
+        }
+        let (mask, chunk) = (mask.mask, mask.chunk);
         let lk = k.dim(2)?;
         let rep = nh / nkv;
         if let Some(c) = chunk {

@@ -379,10 +379,13 @@ impl VisionBlock {
         )?;
         let x = (x + a)?;
         let n = ops::rms_norm(&x, &self.norm2, EPS, mode)?;
-        let m = self
-            .mlp
-            .down_proj
-            .forward(&(self.mlp.gate_proj.forward(&n)?.silu()? * self.mlp.up_proj.forward(&n)?)?)?;
+        let (g, u) = (self.mlp.gate_proj.forward(&n)?, self.mlp.up_proj.forward(&n)?);
+        let gu = if crate::fused::enabled(&g) {
+            crate::fused::swiglu(&g, &u)?
+        } else {
+            (g.silu()? * u)?
+        };
+        let m = self.mlp.down_proj.forward(&gu)?;
         Ok((x + m)?)
     }
 }
