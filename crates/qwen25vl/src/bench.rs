@@ -150,6 +150,7 @@ pub fn run(model: &Qwen25VL, shape: &BenchShape) -> Result<BenchResult> {
             sampling: Sampling::Greedy,
             allowed_tokens: None,
             stop_tokens: vec![],
+            ..Default::default()
         };
         let out = g.generate(
             &Prompt {

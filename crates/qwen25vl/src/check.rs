@@ -233,6 +233,7 @@ pub fn check_fixture(dir: &Path, tol: Tolerances) -> Result<CheckReport> {
         sampling: Sampling::Greedy,
         allowed_tokens: None,
         stop_tokens: vec![],
+        ..Default::default()
     };
     let got = g.generate(
         &Prompt {

@@ -36,6 +36,9 @@ pub struct GenerateOptions {
     pub allowed_tokens: Option<Vec<u32>>,
     /// Generation stops after emitting one of these (it is included in the output).
     pub stop_tokens: Vec<u32>,
+    /// `(token, bias)` added to the token's logit before every choice (a decoding-time prior,
+    /// e.g. towards the policy's `stop`); empty: the logits as the model gives them.
+    pub logit_bias: Vec<(u32, f32)>,
 }
 
 impl Default for GenerateOptions {
@@ -45,6 +48,7 @@ impl Default for GenerateOptions {
             sampling: Sampling::Greedy,
             allowed_tokens: None,
             stop_tokens: Vec::new(),
+            logit_bias: Vec::new(),
         }
     }
 }
@@ -82,7 +86,27 @@ pub fn select_token(
     allowed: Option<&[u32]>,
     rng: &mut rand_chacha::ChaCha8Rng,
 ) -> Result<u32> {
+    select_token_biased(logits, sampling, allowed, &[], rng)
+}
+
+/// [`select_token`] with `(token, bias)` pairs added to the logits first.
+pub fn select_token_biased(
+    logits: &Tensor,
+    sampling: Sampling,
+    allowed: Option<&[u32]>,
+    bias: &[(u32, f32)],
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Result<u32> {
     let mut v: Vec<f32> = logits.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+    for &(t, b) in bias {
+        match v.get_mut(t as usize) {
+            Some(x) => *x += b,
+            None => bail!(
+                "logit bias for token {t} outside the vocabulary of {}",
+                v.len()
+            ),
+        }
+    }
     if let Some(a) = allowed {
         if a.is_empty() {
             bail!("the allowed token set is empty");
@@ -277,10 +301,11 @@ impl<'m> Generator<'m> {
         let (mut logits, _) = self.prefill(prompt)?;
         let mut out = Vec::with_capacity(opts.max_new_tokens);
         for i in 0..opts.max_new_tokens {
-            let t = select_token(
+            let t = select_token_biased(
                 &logits,
                 opts.sampling,
                 opts.allowed_tokens.as_deref(),
+                &opts.logit_bias,
                 &mut rng,
             )?;
             out.push(t);

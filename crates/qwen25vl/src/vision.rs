@@ -379,7 +379,10 @@ impl VisionBlock {
         )?;
         let x = (x + a)?;
         let n = ops::rms_norm(&x, &self.norm2, EPS, mode)?;
-        let (g, u) = (self.mlp.gate_proj.forward(&n)?, self.mlp.up_proj.forward(&n)?);
+        let (g, u) = (
+            self.mlp.gate_proj.forward(&n)?,
+            self.mlp.up_proj.forward(&n)?,
+        );
         let gu = if crate::fused::enabled(&g) {
             crate::fused::swiglu(&g, &u)?
         } else {

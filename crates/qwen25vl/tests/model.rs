@@ -502,6 +502,7 @@ fn constrained_and_sampled_generation() {
         sampling: Sampling::Greedy,
         allowed_tokens: Some(allowed.clone()),
         stop_tokens: vec![],
+        ..Default::default()
     };
     let out = Generator::new(&m).generate(&p, &opts).unwrap();
     assert_eq!(out.len(), 5);

@@ -47,6 +47,14 @@ pub struct PolicyOptions {
     /// Seed of the sampling; a call's seed mixes it with the episode id and the call index, so
     /// results do not depend on which worker ran an episode.
     pub seed: u64,
+    /// Actions of each decided chunk that are executed before the next model call, 1 to
+    /// [`WINDOW_SIZE`]. The paper executes the whole chunk open loop (5, the default); fewer
+    /// re-plans from fresh views more often (receding horizon) at more calls per action.
+    pub actions_per_call: usize,
+    /// Added to the `stop` token's logit before each non-CoT action is chosen (0: the model's
+    /// own arg-max, the paper). A decoding prior for policies that stop too rarely; choose it
+    /// on the val split.
+    pub stop_bias: f32,
 }
 
 impl Default for PolicyOptions {
@@ -57,6 +65,8 @@ impl Default for PolicyOptions {
             cache_frames: true,
             temperature: 0.0,
             seed: 0,
+            actions_per_call: WINDOW_SIZE,
+            stop_bias: 0.0,
         }
     }
 }
@@ -68,6 +78,16 @@ impl PolicyOptions {
             self.temperature.is_finite() && self.temperature >= 0.0,
             "temperature {} must be a finite number >= 0 (0: arg-max)",
             self.temperature
+        );
+        anyhow::ensure!(
+            (1..=WINDOW_SIZE).contains(&self.actions_per_call),
+            "actions per call {} must be between 1 and {WINDOW_SIZE}",
+            self.actions_per_call
+        );
+        anyhow::ensure!(
+            self.stop_bias.is_finite(),
+            "stop bias {} must be finite",
+            self.stop_bias
         );
         Ok(())
     }
@@ -314,7 +334,8 @@ impl PolicyAgent {
         let action_ids = self.nav.action_ids();
         let sampling = self.sampling(s);
         let opts = if mode == Mode::NonCot {
-            // The non-CoT answer's fixed prefix, then at most 5 action tokens.
+            // The non-CoT answer's fixed prefix, then at most 5 action tokens (only as many
+            // as will be executed).
             ids.extend([
                 t.think_start,
                 t.think_end,
@@ -323,10 +344,15 @@ impl PolicyAgent {
                 t.answer_start,
             ]);
             GenerateOptions {
-                max_new_tokens: WINDOW_SIZE,
+                max_new_tokens: self.opts.actions_per_call,
                 sampling,
                 allowed_tokens: Some(action_ids.to_vec()),
                 stop_tokens: vec![t.stop],
+                logit_bias: if self.opts.stop_bias == 0.0 {
+                    Vec::new()
+                } else {
+                    vec![(t.stop, self.opts.stop_bias)]
+                },
             }
         } else {
             GenerateOptions {
@@ -334,6 +360,7 @@ impl PolicyAgent {
                 sampling,
                 allowed_tokens: None,
                 stop_tokens: vec![t.answer_end, self.nav.tokenizer.specials().im_end],
+                logit_bias: Vec::new(),
             }
         };
         let prompt = Prompt {
@@ -368,7 +395,8 @@ impl PolicyAgent {
 impl PolicyAgent {
     /// One step of `session`, as [`Agent::act`] takes it in `eval`: the history rule for the
     /// previous action, then the next planned action or, with none left, a model call deciding
-    /// up to 5 (cut after a `stop`; an unparsed answer is a `stop`). `stops` is the prompt's
+    /// up to 5 (cut after a `stop` and to [`PolicyOptions::actions_per_call`]; an unparsed
+    /// answer is a `stop`). `stops` is the prompt's
     /// count of earlier stops.
     pub fn step_session(
         &mut self,
@@ -391,6 +419,7 @@ impl PolicyAgent {
                 if let Some(k) = chunk.iter().position(|&a| a == Action::Stop) {
                     chunk.truncate(k + 1);
                 }
+                chunk.truncate(self.opts.actions_per_call);
                 if chunk.is_empty() {
                     s.parse_failures += 1;
                     Action::Stop

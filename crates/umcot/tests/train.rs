@@ -517,10 +517,12 @@ fn the_policy_decides_as_the_training_forward_predicts() -> Result<()> {
     let mut nav = NavModel::load(&dir, &candle_core::Device::Cpu)?;
     let mut expected = Vec::new();
     let mut first_logits: Option<[f32; 4]> = None;
+    let mut all_logits: Vec<[f32; 4]> = Vec::new();
     for s in store.samples() {
         let frames = store.load_images(s)?;
         let refs: Vec<&RgbImage> = frames.iter().collect();
         let (_, logits) = nav.first_action_logits(s, &refs, umcot::Mode::NonCot)?;
+        all_logits.push(logits);
         first_logits.get_or_insert(logits);
         let best = (0..4)
             .max_by(|&a, &b| logits[a].total_cmp(&logits[b]))
@@ -537,6 +539,34 @@ fn the_policy_decides_as_the_training_forward_predicts() -> Result<()> {
     }
     // A constant prediction would make the comparison weak: the random net varies with input.
     assert!(distinct.len() > 1, "{distinct:?}");
+
+    // A stop bias b decides as the arg-max of the action logits with b added to `stop`'s
+    // (huge: every call stops at once), and one action per call decodes exactly one.
+    for bias in [1.5f32, 1e3] {
+        *agent.options_mut() = umcot::policy::PolicyOptions {
+            stop_bias: bias,
+            actions_per_call: 1,
+            ..Default::default()
+        };
+        for (s, logits) in store.samples().iter().zip(&all_logits) {
+            let mut shifted = *logits;
+            shifted[Action::Stop.id()] += bias;
+            let best = (0..4)
+                .max_by(|&a, &b| shifted[a].total_cmp(&shifted[b]))
+                .unwrap();
+            let (history, views) = stored_views(&store, s)?;
+            let (_, got) = agent.time_call(&s.instruction, &history, &views, s.stop_count)?;
+            assert_eq!(
+                got,
+                vec![Action::from_id(best).unwrap()],
+                "bias {bias}, {}",
+                s.slice_id
+            );
+            if bias > 100.0 {
+                assert_eq!(got, vec![Action::Stop]);
+            }
+        }
+    }
 
     // With a temperature of 1 the first action is drawn from softmax(logits): over many seeds
     // its frequencies match the probabilities (within 4 standard errors), and two agents with

@@ -113,6 +113,9 @@ pub struct Args {
     /// Decoding temperature of the trained policies (0: arg-max).
     #[arg(long, default_value_t = 0.0)]
     temperature: f64,
+    /// Added to the trained policies' `stop` logit when they decode (0: plain arg-max).
+    #[arg(long, default_value_t = super::quickstart::STOP_BIAS, allow_hyphen_values = true)]
+    stop_bias: f32,
     /// The base every variant is fine-tuned from: `none` (random init) or a `fantasyvln
     /// pretrain` output (`P/base`).
     #[arg(long, default_value = "none")]
@@ -513,7 +516,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         vqvae: &vqvae_encoder(args.vqvae.as_deref())?,
         train_trajectories: (args.train_trajectories > 0).then_some(args.train_trajectories),
     };
-    let options = policy_options(args.temperature, args.seed)?;
+    let options = policy_options(args.temperature, args.stop_bias, args.seed)?;
     let base = base_adapter(&args.base)?;
     let store_of = |v: &Variant| match v.var_k {
         None => args.out.join("samples"),

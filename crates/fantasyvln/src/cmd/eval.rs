@@ -42,6 +42,14 @@ pub struct Args {
     /// from the learnt distribution (seeded by `--seed`, the episode and the call).
     #[arg(long, default_value_t = 0.0)]
     temperature: f64,
+    /// Actions of each decided chunk the policy executes before it calls the model again, 1 to
+    /// 5 (5, the paper: the whole chunk open loop; 1 re-plans after every action).
+    #[arg(long, default_value_t = umcot::prompt::WINDOW_SIZE)]
+    actions_per_call: usize,
+    /// Added to the policy's `stop` logit in non-CoT decoding (0: plain arg-max, the paper);
+    /// for policies that stop too rarely. Choose it on the val split.
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    stop_bias: f32,
     /// Seed of the random agent and of `--random-start`.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -95,6 +103,10 @@ struct AgentSpec {
     cache_frames: bool,
     /// `--temperature` (the policy).
     temperature: f64,
+    /// `--actions-per-call` (the policy).
+    actions_per_call: usize,
+    /// `--stop-bias` (the policy).
+    stop_bias: f32,
     /// `--seed`.
     seed: u64,
 }
@@ -117,6 +129,8 @@ fn build_agent(spec: &AgentSpec) -> anyhow::Result<Box<dyn Agent>> {
                 cache_frames: spec.cache_frames,
                 temperature: spec.temperature,
                 seed: spec.seed,
+                actions_per_call: spec.actions_per_call,
+                stop_bias: spec.stop_bias,
                 ..Default::default()
             };
             Ok(Box::new(umcot::policy::PolicyAgent::load(dir, opts)?))
@@ -206,10 +220,12 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     );
     umcot::policy::PolicyOptions {
         temperature: args.temperature,
+        actions_per_call: args.actions_per_call,
+        stop_bias: args.stop_bias,
         ..Default::default()
     }
     .validate()
-    .context("--temperature")?;
+    .context("--temperature / --actions-per-call / --stop-bias")?;
     anyhow::ensure!(
         (1..=lhvln::metrics::MAX_COUNT as usize).contains(&args.max_steps),
         "--max-steps = {} is out of range (1..={})",
@@ -260,6 +276,8 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         mode: args.mode.clone(),
         cache_frames: !args.no_frame_cache,
         temperature: args.temperature,
+        actions_per_call: args.actions_per_call,
+        stop_bias: args.stop_bias,
     };
     let make_agent_fn = || build_agent(&spec);
     let opts = EvalOptions {

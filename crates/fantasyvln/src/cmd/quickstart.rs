@@ -108,6 +108,10 @@ pub struct Args {
     /// Decoding temperature of the trained policy (0: arg-max).
     #[arg(long, default_value_t = 0.0)]
     temperature: f64,
+    /// Added to the trained policy's `stop` logit when it decodes (0: plain arg-max, the
+    /// paper's decoding).
+    #[arg(long, default_value_t = STOP_BIAS, allow_hyphen_values = true)]
+    stop_bias: f32,
     /// The base the policy is fine-tuned from: `none` (the random-init tiny model) or a
     /// `fantasyvln pretrain` output (`P/base`).
     #[arg(long, default_value = "none")]
@@ -143,7 +147,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         vqvae: &vqvae_encoder(args.vqvae.as_deref())?,
         train_trajectories: (args.train_trajectories > 0).then_some(args.train_trajectories),
     };
-    let options = policy_options(args.temperature, args.seed)?;
+    let options = policy_options(args.temperature, args.stop_bias, args.seed)?;
     let samples = args.out.join("samples");
     let mut cfg = quickstart_config(
         &samples,
@@ -286,14 +290,23 @@ impl DataPlan<'_> {
     }
 }
 
-/// The policy's decoding settings from `--temperature` (checked: finite, >= 0) and the seed.
-pub fn policy_options(temperature: f64, seed: u64) -> anyhow::Result<PolicyOptions> {
+/// The quickstart's and the ablation's `--stop-bias` default.
+pub const STOP_BIAS: f32 = 0.0;
+
+/// The policy's decoding settings from `--temperature` (checked: finite, >= 0), `--stop-bias`
+/// (finite) and the seed.
+pub fn policy_options(
+    temperature: f64,
+    stop_bias: f32,
+    seed: u64,
+) -> anyhow::Result<PolicyOptions> {
     let opts = PolicyOptions {
         temperature,
+        stop_bias,
         seed,
         ..PolicyOptions::default()
     };
-    opts.validate().context("--temperature")?;
+    opts.validate().context("--temperature / --stop-bias")?;
     Ok(opts)
 }
 

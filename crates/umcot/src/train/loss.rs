@@ -44,7 +44,9 @@ pub fn log_softmax(xs: &Tensor) -> Result<Tensor> {
 }
 
 /// Mean cross-entropy of `logits` against `targets` over `mask`; zero (with a graph) if the mask
-/// is empty, so a mode without reasoning tokens contributes nothing.
+/// is empty, so a mode without reasoning tokens contributes nothing. Mask entries above 1 weigh
+/// their tokens (a weighted mean: the sum of weighted losses over the sum of weights); the
+/// token count and the accuracy count every position with a non-zero entry once.
 pub fn masked_ce(logits: &Tensor, targets: &Tensor, mask: &Tensor) -> Result<MaskedCe> {
     let (b, t, v) = logits.dims3()?;
     ensure!(
@@ -63,17 +65,22 @@ pub fn masked_ce(logits: &Tensor, targets: &Tensor, mask: &Tensor) -> Result<Mas
     let m = mask.reshape(b * t)?.to_dtype(flat.dtype())?;
     let logp = log_softmax(&flat)?;
     let picked = logp.gather(&tgt.unsqueeze(1)?, 1)?.squeeze(1)?;
-    let count_f = m.sum_all()?.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-    let count = count_f.round() as usize;
+    let weight = m.sum_all()?.to_dtype(DType::F32)?.to_scalar::<f32>()?;
+    let on = m.gt(0.0)?.to_dtype(m.dtype())?;
+    let count = on
+        .sum_all()?
+        .to_dtype(DType::F32)?
+        .to_scalar::<f32>()?
+        .round() as usize;
     let loss = (picked * &m)?.sum_all()?.neg()?;
     let loss = if count > 0 {
-        (loss / count_f as f64)?
+        (loss / weight as f64)?
     } else {
         (loss * 0.0)?
     };
     let pred = flat.argmax(D::Minus1)?;
     let hits = pred.eq(&tgt)?.to_dtype(m.dtype())?;
-    let correct = (hits * &m)?
+    let correct = (hits * &on)?
         .sum_all()?
         .to_dtype(DType::F32)?
         .to_scalar::<f32>()?;
@@ -130,6 +137,26 @@ mod tests {
         let got = ce.loss.to_scalar::<f32>()? as f64;
         assert!((got - (lse - 2.0)).abs() < 1e-5, "{got}");
         assert_eq!((ce.correct, ce.count), (1, 1));
+        Ok(())
+    }
+
+    /// Weighted entries (the stop weight): the loss is the weighted mean, the counts unweighted.
+    #[test]
+    fn masked_ce_weights_are_a_weighted_mean() -> Result<()> {
+        let dev = Device::Cpu;
+        let logits = Tensor::new(
+            &[[[0.0f32, 1.0, 2.0], [5.0, 0.0, 0.0], [0.0, 0.0, 0.0]]],
+            &dev,
+        )?;
+        let targets = Tensor::new(&[[2u32, 1, 0]], &dev)?;
+        let mask = Tensor::new(&[[1f32, 3.0, 0.0]], &dev)?;
+        let ce = masked_ce(&logits, &targets, &mask)?;
+        let l0 = (1f64 + 1f64.exp() + 2f64.exp()).ln() - 2.0;
+        let l1 = (5f64.exp() + 2.0).ln();
+        let want = (l0 + 3.0 * l1) / 4.0;
+        let got = ce.loss.to_scalar::<f32>()? as f64;
+        assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+        assert_eq!((ce.correct, ce.count), (1, 2));
         Ok(())
     }
 

@@ -103,6 +103,10 @@ pub struct TrainSettings {
     /// Consecutive iterations with a NaN or infinite loss or gradient tolerated (their updates
     /// skipped) before the run stops with an error; 0 stops at the first.
     pub max_nonfinite_steps: usize,
+    /// Weight of a `stop` action target in the answer loss, relative to every other answer
+    /// token (1: the paper's plain mean). `stop` is about one action in twenty, and a policy
+    /// that never learns it cannot finish a subtask.
+    pub stop_weight: f64,
 }
 
 /// The device a `train.device` value names.
@@ -143,6 +147,7 @@ impl Default for TrainSettings {
             keep_checkpoints: 2,
             device: "cpu".into(),
             max_nonfinite_steps: 0,
+            stop_weight: 1.0,
         }
     }
 }
@@ -185,6 +190,11 @@ impl TrainConfig {
         }
         ensure!(self.train.steps > 0, "train.steps must be > 0");
         ensure!(self.train.cot_every > 0, "train.cot_every must be > 0");
+        ensure!(
+            self.train.stop_weight.is_finite() && self.train.stop_weight > 0.0,
+            "train.stop_weight = {} must be a finite number > 0 (1: the plain mean)",
+            self.train.stop_weight
+        );
         ensure!(
             self.train.cot_every == 1 || modes.contains(&Mode::NonCot),
             "train.cot_every = {} needs non_cot in data.modes (it is what the other iterations train)",
@@ -391,7 +401,14 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
                     continue;
                 }
                 let seqs: Vec<&Rendered> = chunk.iter().map(|&k| &rendered[k][mi]).collect();
-                batches.push(mode_batch(&nav, mode, &seqs, &frames, &device)?);
+                batches.push(mode_batch(
+                    &nav,
+                    mode,
+                    &seqs,
+                    &frames,
+                    s.stop_weight as f32,
+                    &device,
+                )?);
             }
             micro.push(batches);
         }
@@ -710,11 +727,13 @@ fn render_all(
         .collect()
 }
 
+/// One mode's batch of `seqs`; `stop_weight` weighs the answer's `stop` targets in the loss.
 fn mode_batch(
     nav: &NavModel,
     mode: Mode,
     seqs: &[&Rendered],
     frames: &Frames,
+    stop_weight: f32,
     device: &Device,
 ) -> Result<ModeBatch<SeqBatch>> {
     let embeds = &frames.by_hash;
@@ -750,12 +769,24 @@ fn mode_batch(
         positions.extend(r.actions.iter().map(|&k| (0usize, base + k)));
     }
     let n = targets.len();
+    let stop = nav.tokens.stop;
+    let weights: Vec<f32> = targets
+        .iter()
+        .zip(&reasoning)
+        .map(|(&t, &r)| {
+            if t == stop && r == 0.0 {
+                stop_weight
+            } else {
+                1.0
+            }
+        })
+        .collect();
     Ok(ModeBatch {
         mode,
         input,
         targets: BranchTargets {
             targets: Tensor::from_vec(targets, (1, n), device)?,
-            answer_mask: Tensor::ones((1, n), candle_core::DType::F32, device)?,
+            answer_mask: Tensor::from_vec(weights, (1, n), device)?,
             reasoning_mask: Tensor::from_vec(reasoning, (1, n), device)?,
             action_positions: positions,
         },
