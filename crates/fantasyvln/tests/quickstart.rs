@@ -45,6 +45,17 @@ fn a_tiny_quickstart_reports_cot_updates_and_isr_intervals() {
             "{agent}: {isr} outside {ci:?}"
         );
     }
+    // Each agent's results file is published whole; no staging file is left behind.
+    for agent in ["random", "forward", "oracle", "fantasyvln"] {
+        let r = out.join(format!("results_{agent}.jsonl"));
+        assert!(r.is_file(), "{} missing", r.display());
+    }
+    let partial: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .filter(|n| n.ends_with(".partial"))
+        .collect();
+    assert!(partial.is_empty(), "staging files left: {partial:?}");
     // The oracle succeeds on every subtask of every episode: no spread at all.
     assert_eq!(
         v["agents"]["oracle"]["ISR_ci"],

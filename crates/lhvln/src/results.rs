@@ -1,5 +1,8 @@
 //! `results.jsonl`: one [`EpisodeRecord`] per line. Reading names the file and line of a bad
 //! record; writing appends and fsyncs each record so a crashed evaluation keeps what it finished.
+//! No writer truncates a results file in place: a fresh run stages its records beside the file
+//! and renames them over it only when it finishes ([`ResultsWriter::create_staged`] and
+//! [`ResultsWriter::commit`]); a resumed run appends ([`ResultsWriter::resume`]).
 
 use std::collections::HashSet;
 use std::io::{BufRead, Write};
@@ -40,8 +43,9 @@ pub struct ResultsWriter {
 }
 
 impl ResultsWriter {
-    /// Creates (truncates) the file.
-    pub fn create(path: &Path) -> anyhow::Result<ResultsWriter> {
+    /// Creates (truncates) the file at `path` itself; only for a file nobody else reads (a
+    /// staging file, or a resumed file that does not exist yet).
+    fn create_in_place(path: &Path) -> anyhow::Result<ResultsWriter> {
         if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
@@ -63,13 +67,13 @@ impl ResultsWriter {
             .with_context(|| format!("{} has no file name", path.display()))?
             .to_string_lossy();
         let staging = path.with_file_name(format!(".{name}.partial"));
-        let mut w = ResultsWriter::create(&staging)?;
+        let mut w = ResultsWriter::create_in_place(&staging)?;
         w.publish = Some(path.to_path_buf());
         Ok(w)
     }
 
-    /// Publishes a staged file at its final path (atomically, durably); a no-op for a file
-    /// written in place (`create`, `resume`). Returns the final path.
+    /// Publishes a staged file at its final path (atomically, durably); a no-op for a resumed
+    /// file, which is appended in place. Returns the final path.
     pub fn commit(self) -> anyhow::Result<PathBuf> {
         let Some(dst) = self.publish else {
             return Ok(self.path);
@@ -90,7 +94,7 @@ impl ResultsWriter {
     /// an error naming the line.
     pub fn resume(path: &Path) -> anyhow::Result<(ResultsWriter, HashSet<String>)> {
         if !path.exists() {
-            return Ok((ResultsWriter::create(path)?, HashSet::new()));
+            return Ok((ResultsWriter::create_in_place(path)?, HashSet::new()));
         }
         let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
         let keep = match bytes.iter().rposition(|&b| b == b'\n') {
@@ -169,10 +173,10 @@ mod tests {
     fn append_resume_and_partial_line() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("sub/results.jsonl");
-        let mut w = ResultsWriter::create(&p).unwrap();
+        let mut w = ResultsWriter::create_staged(&p).unwrap();
         w.append(&rec("a")).unwrap();
         w.append(&rec("b")).unwrap();
-        drop(w);
+        assert_eq!(w.commit().unwrap(), p);
         // Simulate a crash mid-line.
         let mut f = std::fs::OpenOptions::new().append(true).open(&p).unwrap();
         f.write_all(b"{\"episode\": \"c\", \"ki").unwrap();
@@ -184,6 +188,13 @@ mod tests {
         let all = read_results(&p).unwrap();
         assert_eq!(all.len(), 3);
         assert_eq!(all[2], rec("c"));
+
+        // A fresh run that fails (dropped before `commit`) leaves the finished file as it was.
+        let before = std::fs::read(&p).unwrap();
+        let mut w = ResultsWriter::create_staged(&p).unwrap();
+        w.append(&rec("z")).unwrap();
+        drop(w);
+        assert_eq!(std::fs::read(&p).unwrap(), before);
 
         std::fs::write(&p, "{\"episode\": 1}\n").unwrap();
         let e = format!("{:#}", read_results(&p).unwrap_err());

@@ -496,7 +496,8 @@ pub fn eval_agent(
             lhvln::agents::make_agent(name, seed)
         }
     };
-    let writer = std::sync::Mutex::new(ResultsWriter::create(out)?);
+    // Staged: a run that fails leaves an earlier `out` as it was.
+    let writer = std::sync::Mutex::new(ResultsWriter::create_staged(out)?);
     let bar = indicatif::ProgressBar::new(episodes.len() as u64);
     if !progress {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
@@ -516,6 +517,10 @@ pub fn eval_agent(
         &|r| writer.lock().unwrap_or_else(|e| e.into_inner()).append(r),
     )?;
     bar.finish_and_clear();
+    writer
+        .into_inner()
+        .unwrap_or_else(|e| e.into_inner())
+        .commit()?;
     let buckets = compute_buckets(&summary.records, IsrMode::Micro);
     let m = buckets
         .get("result")
