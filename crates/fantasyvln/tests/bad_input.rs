@@ -216,3 +216,104 @@ fn impossible_records_and_non_finite_settings_are_refused() {
         "{e}"
     );
 }
+
+#[test]
+fn counts_steps_sides_and_reals_of_flags_are_bounded() {
+    let cases: &[(&[&str], &str)] = &[
+        (
+            &[
+                "var",
+                "recon",
+                "--vqvae",
+                "v.pth",
+                "--out",
+                "o.png",
+                "--tile",
+                "1000000000",
+                "i.png",
+            ],
+            "--tile",
+        ),
+        (
+            &[
+                "var",
+                "recon",
+                "--vqvae",
+                "v.pth",
+                "--out",
+                "o.png",
+                "--top-k",
+                "1000000000000",
+                "i.png",
+            ],
+            "--top-k",
+        ),
+        (
+            &[
+                "var", "recon", "--vqvae", "v.pth", "--out", "o.png", "--top-p", "nan", "i.png",
+            ],
+            "--top-p",
+        ),
+        (
+            &[
+                "var",
+                "train",
+                "--images",
+                "i",
+                "--out",
+                "o",
+                "--steps",
+                "1000000000000",
+            ],
+            "--steps",
+        ),
+        (
+            &[
+                "var",
+                "train",
+                "--images",
+                "i",
+                "--out",
+                "o",
+                "--max-minutes",
+                "-1",
+            ],
+            "--max-minutes",
+        ),
+        (
+            &[
+                "var",
+                "bench",
+                "--vqvae",
+                "v.pth",
+                "--images",
+                "1000000000000",
+            ],
+            "--images",
+        ),
+        (
+            &["train", "bench", "--preset", "tiny", "--seq", "100000000"],
+            "--seq",
+        ),
+        (
+            &["prepare", "--data", "d", "--out", "o", "--timeout-s", "inf"],
+            "--timeout-s",
+        ),
+        (
+            &["pretrain", "--out", "o", "--steps", "1000000000000"],
+            "--steps",
+        ),
+    ];
+    for (args, flag) in cases {
+        let e = fails_cleanly(args);
+        assert!(
+            e.contains(flag) && e.contains("out of range"),
+            "{args:?}: {e}"
+        );
+    }
+    // A product of bounded flags is bounded too: the benchmark's tokens per step.
+    let e = fails_cleanly(&[
+        "train", "bench", "--preset", "tiny", "--seq", "1000000", "--batch", "1000000",
+    ]);
+    assert!(e.contains("--seq x --batch"), "{e}");
+}

@@ -157,7 +157,12 @@ impl PretrainConfig {
             self.model.lora_vision,
             "pretraining trains the vision tower: set model.lora_vision"
         );
-        ensure!(self.steps > 0, "steps must be > 0");
+        ensure!(
+            (1..=crate::train::bounds::MAX_STEPS).contains(&self.steps),
+            "steps = {} is out of range (1..={})",
+            self.steps,
+            crate::train::bounds::MAX_STEPS
+        );
         ensure!(self.batch_size > 0, "batch_size must be > 0");
         ensure!(
             self.lr > 0.0 && self.lr.is_finite(),

@@ -126,7 +126,8 @@ pub struct StepStats {
 }
 
 /// Trains a tokenizer on `images` (already `size x size`); calls `on_step` after each step and
-/// stops early when it returns false. Returns the trained variables.
+/// stops early when it returns false. Returns the trained variables. A step whose loss is NaN or
+/// infinite stops the run with an error naming the step (the caller saves nothing).
 pub fn train(
     images: &[RgbImage],
     opts: &TrainOptions,
@@ -208,6 +209,15 @@ pub fn train(
             vq: vq.to_scalar::<f32>()?,
             codes_used: distinct.iter().filter(|&&d| d).count(),
         };
+        if !(stats.rec.is_finite() && stats.vq.is_finite()) {
+            bail!(
+                "training diverged at step {step}: reconstruction loss {}, VQ loss {} \
+                 (lr = {}); nothing was saved: lower --lr",
+                stats.rec,
+                stats.vq,
+                opts.lr
+            );
+        }
         if !on_step(&stats) {
             break;
         }

@@ -279,6 +279,20 @@ fn tiny_training_lowers_the_loss_and_round_trips_through_safetensors() {
     )
     .unwrap();
     assert_eq!(n, 2);
+    // An absurd learning rate diverges: the run stops with an error naming the step.
+    let Err(e) = train(
+        &imgs,
+        &TrainOptions {
+            steps: 10,
+            lr: 1e30,
+            ..opts.clone()
+        },
+        |_| true,
+    ) else {
+        panic!("a run with lr 1e30 trained to the end");
+    };
+    let e = format!("{e:#}");
+    assert!(e.contains("diverged at step") && e.contains("1e30"), "{e}");
     // Continuing from the saved weights starts at the trained loss, not at the random one.
     let mut cont = Vec::new();
     train(

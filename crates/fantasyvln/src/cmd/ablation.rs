@@ -75,7 +75,7 @@ pub struct Args {
     #[arg(long, default_value_t = 4)]
     tasks_per_scene: usize,
     /// Training trajectories prepared into samples (the first N of the train split; 0: all).
-    #[arg(long, default_value_t = 112)]
+    #[arg(long, default_value_t = 112, value_parser = super::flags::count0)]
     train_trajectories: usize,
     /// Dataset seed (also the decoding and bootstrap seed).
     #[arg(long, default_value_t = 7)]
@@ -85,7 +85,7 @@ pub struct Args {
     preset: String,
     /// Training iterations of a four-mode variant: the budget every variant gets (see
     /// `--budget`).
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = 1000, value_parser = super::flags::steps)]
     steps: usize,
     /// How variants with fewer modes spend the budget: equal-passes (more iterations, the same
     /// sample-passes as a four-mode run) or equal-iterations.
@@ -93,17 +93,17 @@ pub struct Args {
     budget: Budget,
     /// The CoT branches train on every k-th iteration (1: the paper; the quickstart's 4 by
     /// default, so that a four-mode run costs what the quickstart's does).
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 4, value_parser = super::flags::steps)]
     cot_every: usize,
     /// Test episodes evaluated (in dataset order; 0: all).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = super::flags::count0)]
     episodes: usize,
     /// Table 5 decodes explicit CoT, tens of times slower than non-CoT: all its rows (the
     /// implicit one too) are evaluated on the first N test episodes (0: all).
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, value_parser = super::flags::count0)]
     cot_episodes: usize,
     /// Token budget of one explicit CoT answer in Table 5 (reasoning + actions).
-    #[arg(long, default_value_t = 768)]
+    #[arg(long, default_value_t = 768, value_parser = super::flags::count)]
     max_cot_tokens: usize,
     /// The VAR family's k values: V-CoT tokens of scales 1..k (k in 1..=10).
     #[arg(long, value_delimiter = ',', default_value = "2,4,6")]
@@ -111,18 +111,18 @@ pub struct Args {
     #[arg(long, help = VQVAE_HELP)]
     vqvae: Option<PathBuf>,
     /// Decoding temperature of the trained policies (0: arg-max).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = super::flags::non_negative)]
     temperature: f64,
     /// The base every variant is fine-tuned from: `none` (random init) or a `fantasyvln
     /// pretrain` output (`P/base`).
     #[arg(long, default_value = "none")]
     base: String,
     /// Iterations between checkpoints of a run (where an interrupted run resumes from).
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 100, value_parser = super::flags::period)]
     checkpoint_every: usize,
     /// Stop the first run that reaches this many iterations in this process, as if the
     /// process were killed there (for tests of the resume); rerun the command to continue.
-    #[arg(long)]
+    #[arg(long, value_parser = super::flags::count)]
     stop_after: Option<usize>,
 }
 

@@ -40,7 +40,7 @@ pub struct Args {
     no_frame_cache: bool,
     /// Decoding temperature of the policy: 0 (default) takes the arg-max action, above 0 samples
     /// from the learnt distribution (seeded by `--seed`, the episode and the call).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = super::flags::non_negative)]
     temperature: f64,
     /// Seed of the random agent and of `--random-start`.
     #[arg(long, default_value_t = 0)]

@@ -71,10 +71,10 @@ struct CommonArgs {
     #[arg(long, default_value_t = 8)]
     concurrency: usize,
     /// Per-request timeout of the openai annotator, seconds.
-    #[arg(long, default_value_t = 120.0)]
+    #[arg(long, default_value_t = 120.0, value_parser = super::flags::positive)]
     timeout_s: f64,
     /// Attempts per slice (transient errors and invalid answers both count).
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 4, value_parser = super::flags::attempts)]
     max_attempts: u32,
     /// First retry delay in milliseconds (doubled after each retry).
     #[arg(long, default_value_t = 1000)]

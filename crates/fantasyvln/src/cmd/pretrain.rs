@@ -30,22 +30,22 @@ pub struct Args {
     #[arg(long, default_value_t = HouseViews::default().poses_per_house)]
     poses_per_house: usize,
     /// Views are resized to at most this side squared before the vision tower (multiple of 28).
-    #[arg(long, default_value_t = PretrainConfig::default().model.image_side)]
+    #[arg(long, default_value_t = PretrainConfig::default().model.image_side, value_parser = super::flags::image_side)]
     image_side: usize,
     /// Seed of the random-init base and of the houses, poses, questions and data order.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Iterations.
-    #[arg(long, default_value_t = PretrainConfig::default().steps)]
+    #[arg(long, default_value_t = PretrainConfig::default().steps, value_parser = super::flags::steps)]
     steps: usize,
     /// Questions per iteration.
-    #[arg(long, default_value_t = PretrainConfig::default().batch_size)]
+    #[arg(long, default_value_t = PretrainConfig::default().batch_size, value_parser = super::flags::count)]
     batch_size: usize,
     /// Peak learning rate.
     #[arg(long, default_value_t = PretrainConfig::default().lr)]
     lr: f64,
     /// Iterations between checkpoints.
-    #[arg(long, default_value_t = PretrainConfig::default().checkpoint_every)]
+    #[arg(long, default_value_t = PretrainConfig::default().checkpoint_every, value_parser = super::flags::period)]
     checkpoint_every: usize,
     /// Print the final report as JSON.
     #[arg(long)]

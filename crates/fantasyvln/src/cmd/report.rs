@@ -32,13 +32,13 @@ pub struct Args {
     #[arg(long)]
     summary: Option<PathBuf>,
     /// Episodes drawn per results file (in file order).
-    #[arg(long, default_value_t = ReportOptions::default().max_episodes)]
+    #[arg(long, default_value_t = ReportOptions::default().max_episodes, value_parser = super::flags::count)]
     episodes: usize,
     /// Steps drawn per episode (every stop, the first and last state, evenly spaced others).
-    #[arg(long, default_value_t = ReportOptions::default().max_steps)]
+    #[arg(long, default_value_t = ReportOptions::default().max_steps, value_parser = super::flags::count)]
     steps: usize,
     /// Model calls drawn per episode (explicit CoT records).
-    #[arg(long, default_value_t = ReportOptions::default().max_calls)]
+    #[arg(long, default_value_t = ReportOptions::default().max_calls, value_parser = super::flags::count)]
     calls: usize,
     /// Side of a view on the page, in pixels.
     #[arg(long, default_value_t = ReportOptions::default().view_px)]

@@ -54,19 +54,19 @@ struct BenchArgs {
     #[arg(long)]
     preset: Option<String>,
     /// Tokens per sequence.
-    #[arg(long, default_value_t = 330)]
+    #[arg(long, default_value_t = 330, value_parser = super::flags::count)]
     seq: usize,
     /// Sequences per step.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, value_parser = super::flags::count)]
     batch: usize,
     /// The loss covers the last A positions of each sequence.
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = 12, value_parser = super::flags::count)]
     answer: usize,
     /// Timed steps (the median is reported), after 2 untimed warm-up steps.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = super::flags::steps)]
     steps: usize,
     /// Worker threads (default: rayon's, i.e. all cores or RAYON_NUM_THREADS).
-    #[arg(long)]
+    #[arg(long, value_parser = super::flags::threads)]
     threads: Option<usize>,
     /// Seed of the weights and token ids.
     #[arg(long, default_value_t = 0)]

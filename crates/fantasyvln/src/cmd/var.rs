@@ -94,7 +94,7 @@ pub struct DecodeArgs {
     #[arg(long)]
     tokens: PathBuf,
     /// Decode scales 1..=N (default: every scale present).
-    #[arg(long)]
+    #[arg(long, value_parser = super::flags::count)]
     scales: Option<usize>,
     /// Output folder; image i is written as `<stem>.png` (or `i.png`).
     #[arg(long)]
@@ -117,13 +117,13 @@ pub struct ReconArgs {
     #[arg(long)]
     class: Option<u32>,
     /// Guidance strength of the completion.
-    #[arg(long, default_value_t = 1.5)]
+    #[arg(long, default_value_t = 1.5, value_parser = super::flags::finite)]
     cfg: f64,
     /// Top-k of the completion (1 = greedy).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = super::flags::count0)]
     top_k: usize,
     /// Top-p of the completion (0 = off).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = super::flags::probability)]
     top_p: f64,
     /// Sampler seed.
     #[arg(long, default_value_t = 0)]
@@ -132,7 +132,7 @@ pub struct ReconArgs {
     #[arg(long, default_value = "exact")]
     preprocess: Preprocess,
     /// Side of each tile in the grid.
-    #[arg(long, default_value_t = 128)]
+    #[arg(long, default_value_t = 128, value_parser = super::flags::tile_side)]
     tile: u32,
     /// Input image.
     image: PathBuf,
@@ -154,7 +154,7 @@ pub struct TableArgs {
     #[arg(long)]
     name: Option<String>,
     /// Use at most this many images (evenly spaced over the sorted list).
-    #[arg(long)]
+    #[arg(long, value_parser = super::flags::count)]
     max_images: Option<usize>,
     /// Preprocessing (see `var encode`).
     #[arg(long, default_value = "exact")]
@@ -177,7 +177,7 @@ pub struct TrainArgs {
     #[arg(long)]
     name: Option<String>,
     /// Use at most this many images (evenly spaced over the sorted list).
-    #[arg(long)]
+    #[arg(long, value_parser = super::flags::count)]
     max_images: Option<usize>,
     /// Output tokenizer (safetensors, reference key layout).
     #[arg(long)]
@@ -198,10 +198,10 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 1)]
     res_blocks: usize,
     /// Optimiser steps.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = 1000, value_parser = super::flags::steps)]
     steps: usize,
     /// Images per step.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 4, value_parser = super::flags::count)]
     batch: usize,
     /// AdamW learning rate.
     #[arg(long, default_value_t = 1e-3)]
@@ -210,13 +210,13 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 0.0)]
     weight_decay: f64,
     /// Commitment loss weight.
-    #[arg(long, default_value_t = 0.25)]
+    #[arg(long, default_value_t = 0.25, value_parser = super::flags::non_negative)]
     beta: f64,
     /// Dead-code restart period in steps (0 = off).
-    #[arg(long, default_value_t = 25)]
+    #[arg(long, default_value_t = 25, value_parser = super::flags::period)]
     restart_every: usize,
     /// Stop after this many minutes (the last step finishes; the model is saved).
-    #[arg(long)]
+    #[arg(long, value_parser = super::flags::positive)]
     max_minutes: Option<f64>,
     /// Save weights as f16 (half the file size).
     #[arg(long)]
@@ -239,13 +239,13 @@ pub struct BenchArgs {
     #[arg(long)]
     vqvae: PathBuf,
     /// Images to encode per measurement (synthetic, at the tokenizer's size).
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = 16, value_parser = super::flags::count)]
     images: usize,
     /// Images per batch.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, value_parser = super::flags::count)]
     batch: usize,
     /// Thread counts to measure (default: 1 and all cores).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', value_parser = super::flags::threads)]
     threads: Vec<usize>,
     /// Print JSON lines instead of text.
     #[arg(long)]

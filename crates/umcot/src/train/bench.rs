@@ -92,11 +92,20 @@ fn config(model: &BenchModel) -> Result<Config> {
     }
 }
 
+/// Most tokens one benchmark step may hold (`--seq` x `--batch`).
+pub const MAX_TOKENS: usize = 1 << 20;
+
 /// Runs the benchmark on the CPU (threads: rayon's pool).
 pub fn run(opts: &TrainBenchOptions) -> Result<TrainBenchResult> {
     ensure!(opts.seq >= 2, "--seq must be at least 2, got {}", opts.seq);
     ensure!(opts.batch > 0, "--batch must be positive");
     ensure!(opts.steps > 0, "--steps must be positive");
+    ensure!(
+        opts.seq.saturating_mul(opts.batch) <= MAX_TOKENS,
+        "--seq x --batch = {} x {} is more than {MAX_TOKENS} tokens per step",
+        opts.seq,
+        opts.batch
+    );
     ensure!(
         opts.answer > 0 && opts.answer < opts.seq,
         "--answer must be in 1..{} (the sequence length), got {}",
