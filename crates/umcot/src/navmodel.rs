@@ -584,7 +584,10 @@ impl NavModel {
             cache: HashMap::new(),
         };
         // A diverged run's weights must not be trained on or evaluated.
-        let what = format!("the adapter in {}", dir.display());
+        let what = format!(
+            "the adapter {}",
+            dir.join(qwen25vl::peft::ADAPTER_WEIGHTS).display()
+        );
         crate::train::guard::ensure_finite_params(&nav.trainable(), &what)?;
         Ok(nav)
     }

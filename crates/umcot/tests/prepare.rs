@@ -230,6 +230,30 @@ fn export_matches_an_independent_rederivation() {
     let store = SampleStore::open(&out).unwrap();
     assert!(store.manifest().complete);
     assert_eq!(store.manifest().var_tokens_per_image, 16);
+    // A rerun on the finished store (after a kill that left temporary files in the store and
+    // in an image folder) writes nothing new, keeps the manifest's counts and removes the temps.
+    let image_dir = std::fs::read_dir(out.join("images"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let temps = [
+        out.join(".manifest.json.tmp999-0"),
+        image_dir.join(".abc.png.tmp999-1.png"),
+    ];
+    for t in &temps {
+        std::fs::write(t, b"torn").unwrap();
+    }
+    let again = run(&opts(&data, &out), Some(&ann), &enc).unwrap();
+    assert_eq!((again.slices, again.samples), (0, 0));
+    assert_eq!(
+        SampleStore::open(&out).unwrap().manifest().counts,
+        store.manifest().counts
+    );
+    for t in &temps {
+        assert!(!t.exists(), "{} left behind", t.display());
+    }
     // The prompt depends only on what the agent has at inference time: the official text
     // filled from the folders on disk (instruction from `config.json`, history and stops from
     // the re-derived slices), not from the sample's own fields.

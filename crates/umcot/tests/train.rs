@@ -724,6 +724,15 @@ fn a_damaged_newest_checkpoint_falls_back_to_the_intact_older_one() -> Result<()
     std::fs::remove_file(ckpts.join("latest"))?;
     let e = err_of(train(&cut, resume_opts(false)));
     assert!(e.contains("NaN") && e.contains("adapter"), "{e}");
+    // The policy (`eval --checkpoint`, `policy bench`, `serve`) refuses it too.
+    let e = err_of(umcot::policy::PolicyAgent::load(
+        &ckpts.join("step-00000002"),
+        Default::default(),
+    ));
+    assert!(
+        e.contains("NaN") && e.contains("adapter_model.safetensors"),
+        "{e}"
+    );
     Ok(())
 }
 
@@ -746,5 +755,65 @@ fn non_finite_settings_are_refused_naming_the_field() -> Result<()> {
     let text = "[model]\npreset = \"tiny\"\nlora_r = 100000000\n[data]\nsamples = \"s\"\n";
     let e = format!("{}", toml::from_str::<TrainConfig>(text).unwrap_err());
     assert!(e.contains("model.lora_r"), "{e}");
+    Ok(())
+}
+
+/// Every entry of every tensor of `file` set to `value` (finite weights that overflow the forward).
+fn overwrite_weights(file: &Path, value: f64) -> Result<()> {
+    let dev = candle_core::Device::Cpu;
+    let mut t = candle_core::safetensors::load(file, &dev)?;
+    for w in t.values_mut() {
+        *w = (w.ones_like()? * value)?;
+    }
+    candle_core::safetensors::save(&t, file)?;
+    Ok(())
+}
+
+/// The `step-N` folders under `ckpts`, sorted.
+fn checkpoint_steps(ckpts: &Path) -> Result<Vec<String>> {
+    let mut names: Vec<String> = std::fs::read_dir(ckpts)?
+        .map(|e| Ok(e?.file_name().to_string_lossy().to_string()))
+        .collect::<Result<_>>()?;
+    names.retain(|n| n.starts_with("step-"));
+    names.sort();
+    Ok(names)
+}
+
+/// A run that goes non-finite stops with an error naming the step and writes no checkpoint for
+/// it: resumed from a checkpoint whose weights are finite but so large that the forward
+/// overflows, the first iteration's loss is NaN.
+#[test]
+fn a_run_that_goes_non_finite_stops_naming_the_step_and_writes_no_checkpoint() -> Result<()> {
+    let tmp = tempfile::tempdir()?;
+    let store = tmp.path().join("samples");
+    synthetic_store(&store, 4)?;
+    let mut cfg = quick(&store, &tmp.path().join("run"), 4);
+    cfg.train.checkpoint_every = 1;
+    train(&cfg, stop_after(2))?;
+    let ckpts = cfg.train.out.join("checkpoints");
+    overwrite_weights(
+        &ckpts.join("step-00000002/model/adapter_model.safetensors"),
+        1e37,
+    )?;
+    let before = checkpoint_steps(&ckpts)?;
+    assert_eq!(before, ["step-00000001", "step-00000002"]);
+
+    let e = err_of(train(&cfg, resume_opts(false)));
+    assert!(
+        e.contains("training diverged at step 3") && e.contains("no checkpoint"),
+        "{e}"
+    );
+    assert_eq!(checkpoint_steps(&ckpts)?, before);
+    assert_eq!(losses(&cfg.train.out.join("metrics.jsonl"))?.len(), 2);
+
+    // Tolerating one non-finite step skips its update; the next one stops the run, and the last
+    // step of the schedule (which always saves) is never reached.
+    cfg.train.max_nonfinite_steps = 1;
+    let e = err_of(train(&cfg, resume_opts(true)));
+    assert!(
+        e.contains("training diverged at step 4") && e.contains("max_nonfinite_steps = 1"),
+        "{e}"
+    );
+    assert_eq!(checkpoint_steps(&ckpts)?, before);
     Ok(())
 }
