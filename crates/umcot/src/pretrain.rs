@@ -26,13 +26,12 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::navmodel::{build_batch, ModelSpec, NavModel, SeqInput};
+use crate::train::checkpoint::{optimizer, save_checkpoint};
 use crate::train::checkpoint::{write_atomic, CheckpointDir};
+use crate::train::config::device;
 use crate::train::loss::masked_ce;
 use crate::train::optim::{CosineSchedule, Grads};
-use crate::train::trainer::{
-    device, optimizer, progress_bar, save_checkpoint, truncate_metrics, EpochOrder, RunOptions,
-    RunState,
-};
+use crate::train::runloop::{progress_bar, truncate_metrics, EpochOrder, RunOptions, RunState};
 
 /// The question prefix: the navigation prompt's own line for the three current views, so the
 /// routing learnt here is the one fine-tuning needs.

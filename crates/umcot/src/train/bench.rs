@@ -15,9 +15,9 @@ use qwen25vl::weights::RandomInit;
 use qwen25vl::{Config, ForwardInput, ForwardMode, Qwen25VL};
 use rand::{Rng, SeedableRng};
 
+use super::checkpoint::optimizer;
 use super::loss::masked_ce;
 use super::optim::Grads;
-use super::trainer::optimizer;
 
 /// Which architecture to time.
 #[derive(Debug, Clone)]

@@ -4,7 +4,7 @@
 
 use anyhow::{bail, Result};
 
-use super::trainer::TrainConfig;
+use super::config::TrainConfig;
 
 /// Largest `train.batch_size * train.grad_accum` (samples per iteration).
 pub const MAX_SAMPLES_PER_ITERATION: usize = 1 << 16;

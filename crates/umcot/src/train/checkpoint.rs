@@ -4,11 +4,20 @@
 //! fsynced, then renamed into place; `latest` (a one-line file, itself replaced atomically) names
 //! the newest complete one. A crash at any point leaves the previous checkpoint valid and at
 //! worst an orphaned `.tmp-*` directory, which the next save removes.
+//!
+//! What a run's checkpoint holds is written and read back here too: the model directory, the
+//! optimizer's moments and step count (`optimizer.safetensors`) and the run state (`state.json`).
 
+use std::collections::{BTreeMap, HashMap};
 use std::fs;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+
+use super::optim::{AdamW, AdamWConfig};
+use super::runloop::RunState;
+use crate::navmodel::NavModel;
 
 pub use crate::store::write_atomic;
 
@@ -113,6 +122,67 @@ impl CheckpointDir {
         }
         Ok(())
     }
+}
+
+/// AdamW over `params`, continuing from a checkpoint's optimizer tensors when given.
+pub(crate) fn optimizer(
+    params: Vec<(String, candle_core::Var)>,
+    lr: f64,
+    weight_decay: f64,
+    state: Option<HashMap<String, Tensor>>,
+) -> Result<AdamW> {
+    let mut opt = AdamW::new(
+        params,
+        AdamWConfig {
+            lr,
+            weight_decay,
+            ..AdamWConfig::default()
+        },
+    )?;
+    if let Some(t) = state {
+        restore_optimizer(&mut opt, t)?;
+    }
+    Ok(opt)
+}
+
+/// Loads the moments and step count [`save_checkpoint`] wrote into `opt`.
+fn restore_optimizer(opt: &mut AdamW, t: HashMap<String, Tensor>) -> Result<()> {
+    let steps = t
+        .get("__steps")
+        .context("optimizer.safetensors lacks __steps")?
+        .to_vec1::<i64>()?
+        .first()
+        .map_or(0, |&n| n.max(0) as usize);
+    let moments: BTreeMap<String, Tensor> = t.into_iter().filter(|(k, _)| k != "__steps").collect();
+    opt.load_state(&moments, steps)
+}
+
+/// Writes the checkpoint of `state`: the model directory, the optimizer moments and step count,
+/// and `state.json`; refuses parameters that are not finite.
+pub(crate) fn save_checkpoint(
+    ckpts: &CheckpointDir,
+    nav: &mut NavModel,
+    opt: &AdamW,
+    state: &RunState,
+    keep: usize,
+) -> Result<()> {
+    let what = format!("refusing to checkpoint step {}", state.step);
+    super::guard::ensure_finite_params(&nav.trainable(), &what)?;
+    ckpts.save(state.step, keep, |dir| {
+        nav.save(&dir.join("model"))?;
+        let (moments, steps) = opt.state();
+        let mut all: HashMap<String, Tensor> = moments.into_iter().collect();
+        all.insert(
+            "__steps".into(),
+            Tensor::new(&[steps as i64], &Device::Cpu)?,
+        );
+        candle_core::safetensors::save(&all, dir.join("optimizer.safetensors"))?;
+        write_atomic(
+            &dir.join("state.json"),
+            serde_json::to_string_pretty(state)?.as_bytes(),
+        )
+    })?;
+    Ok(())
 }
 
 #[cfg(test)]

@@ -13,7 +13,8 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 use super::checkpoint::{write_atomic, CheckpointDir};
-use super::trainer::{RunState, TrainConfig};
+use super::config::TrainConfig;
+use super::runloop::RunState;
 use crate::navmodel::NavModel;
 use crate::store::{SampleStore, MANIFEST, SAMPLES};
 
