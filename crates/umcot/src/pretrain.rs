@@ -12,9 +12,7 @@
 //! weights it was trained from. The run is resumable like `fantasyvln train` (atomic
 //! checkpoints, `--resume`, `metrics.jsonl`).
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::{ensure, Context, Result};
 use candle_core::{Device, Tensor};
@@ -26,12 +24,15 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::navmodel::{build_batch, ModelSpec, NavModel, SeqInput};
-use crate::train::checkpoint::{optimizer, save_checkpoint};
+use crate::train::checkpoint::optimizer;
 use crate::train::checkpoint::{write_atomic, CheckpointDir};
 use crate::train::config::device;
 use crate::train::loss::masked_ce;
+use crate::train::optim::AdamW;
 use crate::train::optim::{CosineSchedule, Grads};
-use crate::train::runloop::{progress_bar, truncate_metrics, EpochOrder, RunOptions, RunState};
+use crate::train::runloop::{
+    run_loop, truncate_metrics, Iteration, LoopPlan, MetricsLine, RunOptions, RunState,
+};
 
 /// The question prefix: the navigation prompt's own line for the three current views, so the
 /// routing learnt here is the one fine-tuning needs.
@@ -432,6 +433,12 @@ pub struct PretrainRecord {
     pub samples_per_s: f64,
 }
 
+impl MetricsLine for PretrainRecord {
+    fn set_samples_per_s(&mut self, samples_per_s: f64) {
+        self.samples_per_s = samples_per_s;
+    }
+}
+
 /// Teacher-forced scores on the held-out samples (`OUT/heldout.json`).
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct HeldoutScore {
@@ -547,63 +554,47 @@ pub fn pretrain(
     truncate_metrics(&metrics_path, state.step)?;
 
     let set = qa_set(&nav, source.samples(false)?, cfg.seed)?;
-    let order = EpochOrder {
-        n: set.items.len(),
-        seed: cfg.seed,
-    };
     let sched = CosineSchedule::with_ratio(cfg.steps, cfg.warmup_ratio);
-    let bar = progress_bar(
-        run.progress,
-        cfg.steps,
-        "pretrain",
-        "{prefix} [{bar:30}] {pos}/{len} {msg} ETA {eta}",
-    );
-    bar.set_position(state.step as u64);
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&metrics_path)
-        .with_context(|| format!("opening {}", metrics_path.display()))?;
-    let stop_at = run
-        .stop_after
-        .map(|n| (state.step + n).min(cfg.steps))
-        .unwrap_or(cfg.steps);
-    let mut guard = crate::train::guard::NonFiniteGuard::new(0);
-    while state.step < stop_at {
-        let t0 = Instant::now();
-        let picks: Vec<usize> = (0..cfg.batch_size)
-            .map(|k| order.at(state.cursor + k))
-            .collect();
-        let score = score_batch(&mut nav, &set, &picks, true, &device)?;
+    let plan = LoopPlan {
+        label: "pretrain",
+        steps: cfg.steps,
+        samples: set.items.len(),
+        per_iter: cfg.batch_size,
+        seed: cfg.seed,
+        checkpoint_every: cfg.checkpoint_every,
+        keep_checkpoints: 2,
+        max_nonfinite_steps: 0,
+        ckpts: &ckpts,
+        metrics: &metrics_path,
+        run,
+    };
+    let iterate = |nav: &mut NavModel,
+                   opt: &mut AdamW,
+                   picks: &[usize],
+                   done: usize|
+     -> Result<Iteration<PretrainRecord>> {
+        let score = score_batch(nav, &set, picks, true, &device)?;
         let loss = score.loss.to_scalar::<f32>()? as f64;
         let mut grads = Grads::new();
         opt.accumulate(&mut grads, &score.loss.backward()?)?;
-        let lr = cfg.lr * sched.factor(state.step);
+        let lr = cfg.lr * sched.factor(done);
         let grad_norm = opt.clipped_step(&grads, lr, cfg.max_grad_norm, 1)?;
-        guard.check(state.step + 1, loss, &[grad_norm])?;
-        state.step += 1;
-        state.cursor += cfg.batch_size;
-        state.initial_loss.get_or_insert(loss);
-        state.last_loss = Some(loss);
-        let rec = PretrainRecord {
-            step: state.step,
-            lr,
+        let token_acc = score.correct_tokens as f64 / score.tokens.max(1) as f64;
+        Ok(Iteration {
             loss,
-            token_acc: score.correct_tokens as f64 / score.tokens.max(1) as f64,
-            grad_norm,
-            samples_per_s: cfg.batch_size as f64 / t0.elapsed().as_secs_f64(),
-        };
-        writeln!(metrics, "{}", serde_json::to_string(&rec)?)?;
-        bar.set_message(format!("loss {loss:.3} acc {:.2}", rec.token_acc));
-        bar.inc(1);
-        if (cfg.checkpoint_every > 0 && state.step.is_multiple_of(cfg.checkpoint_every))
-            || state.step == cfg.steps
-        {
-            metrics.sync_all()?;
-            save_checkpoint(&ckpts, &mut nav, &opt, &state, 2)?;
-        }
-    }
-    bar.finish_and_clear();
+            grad_norms: vec![grad_norm],
+            message: format!("loss {loss:.3} acc {token_acc:.2}"),
+            record: PretrainRecord {
+                step: done + 1,
+                lr,
+                loss,
+                token_acc,
+                grad_norm,
+                samples_per_s: 0.0,
+            },
+        })
+    };
+    run_loop(&plan, &mut nav, &mut opt, &mut state, iterate, || {})?;
     let base_dir = out.join("base");
     let mut heldout = None;
     if state.step == cfg.steps {

@@ -1,16 +1,21 @@
-//! What every run loop (training, perception pretraining) shares: the state that makes a run
-//! resumable, how a run is driven, the seeded order of samples, the progress bar and the
-//! metrics file cut back to a checkpoint.
+//! The one run loop of training and perception pretraining ([`run_loop`]) and what it stands
+//! on: the state that makes a run resumable, how a run is driven, the seeded order of samples,
+//! the progress bar and the metrics file cut back to a checkpoint.
 
+use std::io::Write;
 use std::path::Path;
+use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::write_atomic;
+use super::checkpoint::{save_checkpoint, write_atomic, CheckpointDir};
+use super::guard::NonFiniteGuard;
+use super::optim::AdamW;
+use crate::navmodel::NavModel;
 
 /// The state that makes a run resumable (`state.json` of a checkpoint).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -100,4 +105,113 @@ pub(crate) fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
         out.push('\n');
     }
     write_atomic(path, out.as_bytes())
+}
+
+/// What one iteration of a run loop reports back to [`run_loop`].
+pub(crate) struct Iteration<R> {
+    /// The iteration's objective.
+    pub(crate) loss: f64,
+    /// Pre-clip gradient norms of its optimizer steps.
+    pub(crate) grad_norms: Vec<f64>,
+    /// Its line of `metrics.jsonl` (the loop fills in the throughput).
+    pub(crate) record: R,
+    /// The progress bar's message after it.
+    pub(crate) message: String,
+}
+
+/// A line of `metrics.jsonl` whose throughput the loop measures.
+pub(crate) trait MetricsLine: Serialize {
+    /// Sets the iteration's samples per second.
+    fn set_samples_per_s(&mut self, samples_per_s: f64);
+}
+
+/// How [`run_loop`] runs: the schedule, the data order, checkpoints and progress.
+pub(crate) struct LoopPlan<'a> {
+    /// The progress bar's prefix (`train`, `pretrain`).
+    pub(crate) label: &'static str,
+    /// Iterations of the whole schedule.
+    pub(crate) steps: usize,
+    /// Samples the seeded order draws from.
+    pub(crate) samples: usize,
+    /// Samples per iteration.
+    pub(crate) per_iter: usize,
+    /// Seed of the order.
+    pub(crate) seed: u64,
+    /// Iterations between checkpoints (0: only at the end of the schedule).
+    pub(crate) checkpoint_every: usize,
+    /// Checkpoints kept (0 keeps all).
+    pub(crate) keep_checkpoints: usize,
+    /// Consecutive non-finite iterations tolerated (see [`NonFiniteGuard`]).
+    pub(crate) max_nonfinite_steps: usize,
+    /// Where checkpoints go.
+    pub(crate) ckpts: &'a CheckpointDir,
+    /// The metrics file (appended to).
+    pub(crate) metrics: &'a Path,
+    /// Progress and `stop_after`.
+    pub(crate) run: RunOptions,
+}
+
+/// The one run loop of training and pretraining: from `state` up to the schedule's end (or
+/// `stop_after` iterations of this process), each iteration takes the next `per_iter` samples
+/// of the seeded order and calls `iterate(nav, opt, picks, done)` (`done`: iterations before
+/// it); the loop stops at a non-finite iteration past the allowance (before anything of it is
+/// written), appends the iteration's metrics line, advances the state, and writes a checkpoint
+/// every `checkpoint_every` iterations and at the end of the schedule, calling
+/// `after_checkpoint` after each.
+pub(crate) fn run_loop<R: MetricsLine>(
+    plan: &LoopPlan<'_>,
+    nav: &mut NavModel,
+    opt: &mut AdamW,
+    state: &mut RunState,
+    mut iterate: impl FnMut(&mut NavModel, &mut AdamW, &[usize], usize) -> Result<Iteration<R>>,
+    mut after_checkpoint: impl FnMut(),
+) -> Result<()> {
+    let bar = progress_bar(
+        plan.run.progress,
+        plan.steps,
+        plan.label,
+        "{prefix} [{bar:30}] {pos}/{len} {msg} ETA {eta}",
+    );
+    bar.set_position(state.step as u64);
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(plan.metrics)
+        .with_context(|| format!("opening {}", plan.metrics.display()))?;
+    let order = EpochOrder {
+        n: plan.samples,
+        seed: plan.seed,
+    };
+    let stop_at = plan
+        .run
+        .stop_after
+        .map(|n| (state.step + n).min(plan.steps))
+        .unwrap_or(plan.steps);
+    let mut guard = NonFiniteGuard::new(plan.max_nonfinite_steps);
+    while state.step < stop_at {
+        let t0 = Instant::now();
+        let picks: Vec<usize> = (0..plan.per_iter)
+            .map(|k| order.at(state.cursor + k))
+            .collect();
+        let mut it = iterate(nav, opt, &picks, state.step)?;
+        guard.check(state.step + 1, it.loss, &it.grad_norms)?;
+        state.step += 1;
+        state.cursor += plan.per_iter;
+        state.initial_loss.get_or_insert(it.loss);
+        state.last_loss = Some(it.loss);
+        it.record
+            .set_samples_per_s(plan.per_iter as f64 / t0.elapsed().as_secs_f64());
+        writeln!(metrics, "{}", serde_json::to_string(&it.record)?)?;
+        bar.set_message(it.message);
+        bar.inc(1);
+        if (plan.checkpoint_every > 0 && state.step.is_multiple_of(plan.checkpoint_every))
+            || state.step == plan.steps
+        {
+            metrics.sync_all()?;
+            save_checkpoint(plan.ckpts, nav, opt, state, plan.keep_checkpoints)?;
+            after_checkpoint();
+        }
+    }
+    bar.finish_and_clear();
+    Ok(())
 }

@@ -10,21 +10,22 @@
 //! its curves are drawn to `plots/*.png` at every checkpoint.
 
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::PathBuf;
-use std::time::Instant;
 
-use anyhow::{bail, ensure, Context, Result};
+use anyhow::{bail, ensure, Result};
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 use super::algorithm::{train_iteration, BranchModel, IterationStats, StepSettings};
 use super::batching::{mode_batch, render_all, Rendered};
-use super::checkpoint::{optimizer, save_checkpoint, CheckpointDir};
+use super::checkpoint::{optimizer, CheckpointDir};
 use super::config::{device, TrainConfig};
 use super::frames::frame_store;
+use super::optim::AdamW;
 use super::optim::CosineSchedule;
-use super::runloop::{progress_bar, truncate_metrics, EpochOrder, RunOptions, RunState};
+use super::runloop::{
+    run_loop, truncate_metrics, Iteration, LoopPlan, MetricsLine, RunOptions, RunState,
+};
 use crate::navmodel::{NavModel, SeqBatch};
 use crate::store::SampleStore;
 use crate::Mode;
@@ -49,6 +50,12 @@ pub struct StepRecord {
     pub grad_norms: Vec<f64>,
     /// Throughput of the iteration (samples per second, all modes of a sample count once).
     pub samples_per_s: f64,
+}
+
+impl MetricsLine for StepRecord {
+    fn set_samples_per_s(&mut self, samples_per_s: f64) {
+        self.samples_per_s = samples_per_s;
+    }
 }
 
 /// What a finished run reports.
@@ -148,33 +155,26 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
 
     let action_ids = Tensor::new(&nav.action_ids(), &device)?;
     let sched = CosineSchedule::with_ratio(s.steps, s.warmup_ratio);
-    let per_iter = s.batch_size * s.grad_accum;
-    let bar = progress_bar(
-        progress,
-        s.steps,
-        "train",
-        "{prefix} [{bar:30}] {pos}/{len} {msg} ETA {eta}",
-    );
-    bar.set_position(state.step as u64);
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&metrics_path)
-        .with_context(|| format!("opening {}", metrics_path.display()))?;
-    let order = EpochOrder {
-        n: usable.len(),
+    let plan = LoopPlan {
+        label: "train",
+        steps: s.steps,
+        samples: usable.len(),
+        per_iter: s.batch_size * s.grad_accum,
         seed: s.seed,
+        checkpoint_every: s.checkpoint_every,
+        keep_checkpoints: s.keep_checkpoints,
+        max_nonfinite_steps: s.max_nonfinite_steps,
+        ckpts: &ckpts,
+        metrics: &metrics_path,
+        run,
     };
-    let stop_at = run
-        .stop_after
-        .map(|n| (state.step + n).min(s.steps))
-        .unwrap_or(s.steps);
-    let mut guard = super::guard::NonFiniteGuard::new(s.max_nonfinite_steps);
-    while state.step < stop_at {
-        let t0 = Instant::now();
-        let picks: Vec<usize> = (0..per_iter).map(|k| order.at(state.cursor + k)).collect();
+    let iterate = |nav: &mut NavModel,
+                   opt: &mut AdamW,
+                   picks: &[usize],
+                   done: usize|
+     -> Result<Iteration<StepRecord>> {
         // Iterations 1, 1 + k, 1 + 2k, ... carry the CoT branches (all of them with k = 1).
-        let with_cot = state.step.is_multiple_of(s.cot_every);
+        let with_cot = done.is_multiple_of(s.cot_every);
         let mut micro = Vec::with_capacity(s.grad_accum);
         for chunk in picks.chunks(s.batch_size) {
             let mut batches = Vec::with_capacity(modes.len());
@@ -183,49 +183,31 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
                     continue;
                 }
                 let seqs: Vec<&Rendered> = chunk.iter().map(|&k| &rendered[k][mi]).collect();
-                batches.push(mode_batch(&nav, mode, &seqs, &frames, &device)?);
+                batches.push(mode_batch(nav, mode, &seqs, &frames, &device)?);
             }
             micro.push(batches);
         }
-        let lr = s.lr * sched.factor(state.step);
+        let lr = s.lr * sched.factor(done);
         let settings = StepSettings {
             alignment: s.alignment,
             lr,
             max_grad_norm: s.max_grad_norm,
         };
-        let stats = train_iteration(
-            &mut Branches { nav: &mut nav },
-            &mut opt,
-            &micro,
-            &action_ids,
-            settings,
-        )?;
-        guard.check(state.step + 1, stats.loss, &stats.grad_norms)?;
-        state.step += 1;
-        state.cursor += per_iter;
-        state.initial_loss.get_or_insert(stats.loss);
-        state.last_loss = Some(stats.loss);
-        let rec = record(
-            &stats,
-            state.step,
-            lr,
-            per_iter as f64 / t0.elapsed().as_secs_f64(),
-        );
-        writeln!(metrics, "{}", serde_json::to_string(&rec)?)?;
-        bar.set_message(format!("loss {:.3}", stats.loss));
-        bar.inc(1);
-        if (s.checkpoint_every > 0 && state.step.is_multiple_of(s.checkpoint_every))
-            || state.step == s.steps
-        {
-            metrics.sync_all()?;
-            save_checkpoint(&ckpts, &mut nav, &opt, &state, s.keep_checkpoints)?;
-            // A chart that fails to draw must not stop a run: say so and go on.
-            if let Err(e) = super::plots::write_plots(&metrics_path, &s.out.join("plots")) {
-                tracing::warn!("plotting {}: {e:#}", metrics_path.display());
-            }
+        let stats = train_iteration(&mut Branches { nav }, opt, &micro, &action_ids, settings)?;
+        Ok(Iteration {
+            loss: stats.loss,
+            grad_norms: stats.grad_norms.clone(),
+            message: format!("loss {:.3}", stats.loss),
+            record: record(&stats, done + 1, lr, 0.0),
+        })
+    };
+    // A chart that fails to draw must not stop a run: say so and go on.
+    let plots = || {
+        if let Err(e) = super::plots::write_plots(&metrics_path, &s.out.join("plots")) {
+            tracing::warn!("plotting {}: {e:#}", metrics_path.display());
         }
-    }
-    bar.finish_and_clear();
+    };
+    run_loop(&plan, &mut nav, &mut opt, &mut state, iterate, plots)?;
     let last = ckpts.latest()?;
     Ok(TrainReport {
         steps: state.step,
