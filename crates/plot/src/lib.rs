@@ -1,11 +1,12 @@
 //! Line charts rendered to PNG without system fonts: training-loss curves and the like.
 //!
 //! A [`Chart`] holds a title, axis labels and [`Series`] of `(x, y)` points; [`render`]
-//! draws it into an [`image::RgbImage`] with a white background, light grid, framed axes,
-//! nice tick labels, a legend and one palette colour per series, using an embedded 5x7
-//! bitmap font ([`font`]). [`save_png`] writes the result atomically. Non-finite points
-//! are skipped; with [`Chart::log_y`] non-positive values are skipped too and the y ticks
-//! are powers of ten.
+//! draws it with plotters' bitmap backend into an [`image::RgbImage`]: a white background,
+//! light grid, framed axes, tick labels ([`format_tick`]), a legend and one palette colour per
+//! series, the text in an embedded TrueType font ([`fonts`]). [`save_png`] writes the result
+//! atomically. Non-finite points are skipped; with [`Chart::log_y`] non-positive values are
+//! skipped too and the y axis is logarithmic. The tick helpers ([`nice_ticks`], [`log_ticks`],
+//! [`format_ticks`]) also serve the report's SVG charts.
 //!
 //! ```
 //! use plot::{render, smooth, Chart, Series};
@@ -23,17 +24,13 @@
 #![warn(missing_docs)]
 
 pub mod chart;
-pub mod font;
-pub mod layout;
-pub mod raster;
+pub mod fonts;
 pub mod save;
 pub mod series;
 pub mod style;
 pub mod ticks;
 
 pub use chart::{render, Chart};
-pub use layout::{Axis, Layout};
-pub use raster::Rect;
 pub use save::save_png;
 pub use series::{smooth, Series};
 pub use ticks::{format_tick, format_ticks, log_ticks, nice_ticks};

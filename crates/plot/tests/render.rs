@@ -1,35 +1,29 @@
-//! End-to-end tests of the public API: rendering, layout mapping, text, errors and saving.
+//! End-to-end tests of the public API: rendering (colours, text, skipped points, log axes),
+//! errors and saving.
 
 use image::{Rgb, RgbImage};
-use plot::style::{series_color, BACKGROUND, TEXT};
-use plot::{render, save_png, Chart, Layout, Rect, Series};
+use plot::style::{series_color, BACKGROUND, LEGEND_BORDER};
+use plot::{render, save_png, Chart, Series};
 
-/// Pixels of exactly `color` inside `rect`.
-fn count_in(img: &RgbImage, rect: &Rect, color: Rgb<u8>) -> usize {
-    let area = rect.intersect(&Rect::of_image(img));
-    let mut n = 0;
-    for y in area.y..area.bottom() {
-        for x in area.x..area.right() {
-            if *img.get_pixel(x as u32, y as u32) == color {
-                n += 1;
-            }
-        }
-    }
-    n
+/// Pixels of exactly `color` in rows `rows` of `img`.
+fn count_rows(img: &RgbImage, rows: std::ops::Range<u32>, color: Rgb<u8>) -> usize {
+    rows.flat_map(|y| (0..img.width()).map(move |x| (x, y)))
+        .filter(|&(x, y)| *img.get_pixel(x, y) == color)
+        .count()
 }
 
-/// Pixels inside `rect` that differ from the background.
-fn ink_in(img: &RgbImage, rect: &Rect) -> usize {
-    let area = rect.intersect(&Rect::of_image(img));
-    let mut n = 0;
-    for y in area.y..area.bottom() {
-        for x in area.x..area.right() {
-            if *img.get_pixel(x as u32, y as u32) != BACKGROUND {
-                n += 1;
-            }
-        }
-    }
-    n
+/// Pixels of exactly `color` anywhere in `img`.
+fn count(img: &RgbImage, color: Rgb<u8>) -> usize {
+    count_rows(img, 0..img.height(), color)
+}
+
+/// Dark pixels (text, not grid) in the middle third of the top 16 rows.
+fn dark_in_top_centre(img: &RgbImage) -> usize {
+    let (w, h) = img.dimensions();
+    (0..16.min(h))
+        .flat_map(|y| (w / 3..2 * w / 3).map(move |x| (x, y)))
+        .filter(|&(x, y)| img.get_pixel(x, y).0.iter().all(|&c| c < 128))
+        .count()
 }
 
 /// A flat series at y = 0.25 plus a ramp from 0 to 1 that fixes the y range to [0, 1].
@@ -43,141 +37,16 @@ fn flat_chart() -> Chart {
 }
 
 #[test]
-fn horizontal_series_lands_on_the_predicted_row() {
-    let chart = flat_chart();
-    let (w, h) = (400, 300);
-    let layout = Layout::compute(&chart, w, h).unwrap();
-    assert_eq!((layout.y.lo, layout.y.hi), (0.0, 1.0));
-    assert_eq!((layout.x.lo, layout.x.hi), (0.0, 10.0));
-
-    // The mapping, spelled out independently of the renderer: y = 0 is the bottom row of
-    // the plot area, y = 1 the top row.
-    let p = layout.plot;
-    let expected = p.y as f64 + (p.h - 1) as f64 * (1.0 - 0.25);
-    let predicted = layout.y_to_px(0.25).unwrap();
-    assert!(
-        (predicted - expected).abs() < 1e-9,
-        "{predicted} vs {expected}"
-    );
-    let row = predicted.round() as i64;
-
-    let img = render(&chart, w, h).unwrap();
-    assert_eq!(img.dimensions(), (w, h));
-    let flat = series_color(0);
-    let legend = layout.legend.expect("named series get a legend");
-
-    // Most of the row is the flat series' colour (the ramp crosses it once).
-    let on_row = (0..2)
-        .map(|d| count_in(&img, &Rect::new(p.x, row + d, p.w, 1), flat))
-        .max()
-        .unwrap();
-    assert!(on_row as i64 > p.w * 3 / 4, "only {on_row} of {} px", p.w);
-
-    // Nowhere else (outside the legend swatch) does that colour appear.
-    for (x, y, px) in img.enumerate_pixels() {
-        let (x, y) = (i64::from(x), i64::from(y));
-        if *px == flat && !legend.contains(x, y) {
-            assert!((y - row).abs() <= 2, "flat colour at ({x},{y}), row {row}");
-        }
+fn a_chart_has_its_size_a_white_ground_and_each_series_in_its_colour() {
+    let img = render(&flat_chart(), 640, 400).unwrap();
+    assert_eq!(img.dimensions(), (640, 400));
+    assert_eq!(*img.get_pixel(0, 0), BACKGROUND);
+    assert!(count(&img, BACKGROUND) > 640 * 400 / 2);
+    for i in 0..2 {
+        assert!(count(&img, series_color(i)) > 100, "series {i}");
     }
-}
-
-#[test]
-fn ramp_series_follows_the_axis_mapping() {
-    let chart = flat_chart();
-    let layout = Layout::compute(&chart, 400, 300).unwrap();
-    let img = render(&chart, 400, 300).unwrap();
-    let ramp = series_color(1);
-    let legend = layout.legend.unwrap();
-    let mut checked = 0;
-    for x in [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0] {
-        let cx = layout.x_to_px(x).unwrap().round() as i64;
-        let cy = layout.y_to_px(x / 10.0).unwrap().round() as i64;
-        let near = Rect::new(cx - 2, cy - 2, 5, 5);
-        if !legend.intersect(&near).is_empty() {
-            continue; // The legend box is drawn over the data.
-        }
-        assert!(count_in(&img, &near, ramp) > 0, "ramp missing near x={x}");
-        checked += 1;
-    }
-    assert!(checked >= 5);
-}
-
-#[test]
-fn title_and_legend_text_draw_ink_in_their_boxes() {
-    let chart = flat_chart();
-    let layout = Layout::compute(&chart, 400, 300).unwrap();
-    let img = render(&chart, 400, 300).unwrap();
-
-    let title = layout.title.expect("title box");
-    assert!(count_in(&img, &title, TEXT) > 0);
-    // Title is above the plot area and does not overlap it.
-    assert!(title.bottom() <= layout.plot.y);
-
-    let legend = layout.legend.unwrap();
-    assert!(
-        layout.plot.intersect(&legend) == legend,
-        "legend inside plot"
-    );
-    let inner = legend.inset(2);
-    assert!(count_in(&img, &inner, TEXT) > 0, "legend names");
-    assert!(count_in(&img, &inner, series_color(0)) > 0, "first swatch");
-    assert!(count_in(&img, &inner, series_color(1)) > 0, "second swatch");
-
-    for b in [layout.x_label.unwrap(), layout.y_label.unwrap()] {
-        assert!(count_in(&img, &b, TEXT) > 0, "axis label {b:?}");
-    }
-
-    // More text means more ink in the same box.
-    let mut longer = chart.clone();
-    longer.title = "flat flat flat".into();
-    let l2 = Layout::compute(&longer, 400, 300).unwrap();
-    let img2 = render(&longer, 400, 300).unwrap();
-    assert!(count_in(&img2, &l2.title.unwrap(), TEXT) > count_in(&img, &title, TEXT));
-}
-
-#[test]
-fn empty_labels_and_names_leave_no_boxes() {
-    let chart = Chart {
-        series: vec![Series::new("", vec![(0.0, 1.0), (1.0, 2.0)])],
-        ..Chart::default()
-    };
-    let layout = Layout::compute(&chart, 300, 200).unwrap();
-    assert!(layout.title.is_none() && layout.legend.is_none());
-    assert!(layout.x_label.is_none() && layout.y_label.is_none());
-    let img = render(&chart, 300, 200).unwrap();
-    // The strip above the plot is blank without a title.
-    let strip = Rect::new(0, 0, 300, layout.plot.y - layout.pad);
-    assert_eq!(ink_in(&img, &strip), 0);
-}
-
-#[test]
-fn overlong_text_is_clipped_not_fatal() {
-    let long = "a very long title that cannot possibly fit ".repeat(50);
-    let chart = Chart {
-        title: long.clone(),
-        x_label: long.clone(),
-        y_label: long.clone(),
-        series: vec![Series::new(long, vec![(0.0, 1.0), (1.0, 2.0)])],
-        log_y: false,
-    };
-    let layout = Layout::compute(&chart, 200, 150).unwrap();
-    let full = Rect::new(0, 0, 200, 150);
-    for b in [layout.title, layout.x_label, layout.y_label]
-        .into_iter()
-        .flatten()
-    {
-        assert_eq!(b.intersect(&full), b, "{b:?} leaves the image");
-    }
-    if let Some(legend) = layout.legend {
-        assert_eq!(layout.plot.intersect(&legend), legend);
-    }
-    let img = render(&chart, 200, 150).unwrap();
-    assert_eq!(img.dimensions(), (200, 150));
-    // Non-ASCII text falls back to '?' glyphs instead of failing.
-    let mut odd = chart.clone();
-    odd.title = "loss \u{2014} \u{1f600}".into();
-    render(&odd, 200, 150).unwrap();
+    // A legend is drawn (its frame), since the series have names.
+    assert!(count(&img, LEGEND_BORDER) > 50);
 }
 
 #[test]
@@ -192,14 +61,35 @@ fn distinct_series_get_distinct_colours() {
         series,
         ..Chart::default()
     };
-    let layout = Layout::compute(&chart, 320, 240).unwrap();
     let img = render(&chart, 320, 240).unwrap();
     for i in 0..3 {
-        assert!(
-            count_in(&img, &layout.plot, series_color(i)) > 20,
-            "series {i}"
-        );
+        assert!(count(&img, series_color(i)) > 20, "series {i}");
     }
+}
+
+#[test]
+fn the_title_is_drawn_above_and_unnamed_series_have_no_legend() {
+    let titled = render(&flat_chart(), 400, 300).unwrap();
+    let mut bare = flat_chart();
+    bare.title.clear();
+    for s in &mut bare.series {
+        s.name.clear();
+    }
+    let untitled = render(&bare, 400, 300).unwrap();
+    // The title's dark text sits centred in the top band; without a title that band holds at
+    // most light grid lines.
+    let (with, without) = (dark_in_top_centre(&titled), dark_in_top_centre(&untitled));
+    assert!(with > 20 && without == 0, "{with} vs {without}");
+    // (Antialiased text may hit the frame colour in a few pixels.)
+    assert!(count(&untitled, LEGEND_BORDER) < 10);
+    // Overlong text is clipped, not fatal.
+    let long = Chart {
+        title: "x".repeat(500),
+        x_label: "y".repeat(300),
+        y_label: "z".repeat(300),
+        ..flat_chart()
+    };
+    render(&long, 320, 240).unwrap();
 }
 
 #[test]
@@ -218,16 +108,9 @@ fn non_finite_points_are_skipped() {
         )],
         ..Chart::default()
     };
-    let layout = Layout::compute(&chart, 320, 240).unwrap();
-    assert!(layout.y.lo <= 1.0 && layout.y.hi >= 3.0 && layout.y.hi < 10.0);
-    assert!(layout.x.lo <= 0.0 && layout.x.hi >= 3.0 && layout.x.hi < 10.0);
     let img = render(&chart, 320, 240).unwrap();
     // The line joins the finite neighbours (0, 1) and (3, 3) across the gap.
-    let (cx, cy) = (
-        layout.x_to_px(1.5).unwrap().round() as i64,
-        layout.y_to_px(2.0).unwrap().round() as i64,
-    );
-    assert!(count_in(&img, &Rect::new(cx - 2, cy - 2, 5, 5), series_color(0)) > 0);
+    assert!(count(&img, series_color(0)) > 50);
 }
 
 #[test]
@@ -236,15 +119,18 @@ fn single_point_and_constant_series_render() {
         series: vec![Series::new("p", vec![(5.0, 5.0)])],
         ..Chart::default()
     };
-    let layout = Layout::compute(&one, 200, 150).unwrap();
-    assert!(layout.x.lo < 5.0 && layout.x.hi > 5.0);
-    assert!(layout.y.lo < 5.0 && layout.y.hi > 5.0);
     let img = render(&one, 200, 150).unwrap();
-    assert!(count_in(&img, &layout.plot, series_color(0)) > 0);
+    assert!(count(&img, series_color(0)) > 0);
+    let flat = Chart {
+        series: vec![Series::new("c", vec![(0.0, 2.0), (9.0, 2.0)])],
+        ..Chart::default()
+    };
+    let img = render(&flat, 200, 150).unwrap();
+    assert!(count(&img, series_color(0)) > 20);
 }
 
 #[test]
-fn log_y_uses_decade_ticks_and_skips_non_positive_values() {
+fn log_y_skips_non_positive_values_and_spans_wide_ranges() {
     let chart = Chart {
         title: "log".into(),
         series: vec![Series::new(
@@ -254,35 +140,15 @@ fn log_y_uses_decade_ticks_and_skips_non_positive_values() {
         log_y: true,
         ..Chart::default()
     };
-    let layout = Layout::compute(&chart, 400, 300).unwrap();
-    assert!(layout.y.log);
-    assert_eq!(layout.y.ticks, vec![-2.0, -1.0, 0.0]);
-    assert_eq!(layout.y.labels, vec!["0.01", "0.1", "1"]);
-    // 0.1 sits halfway between 0.01 and 1 on a log axis.
-    let (a, b, c) = (
-        layout.y_to_px(0.01).unwrap(),
-        layout.y_to_px(0.1).unwrap(),
-        layout.y_to_px(1.0).unwrap(),
-    );
-    assert!((b - (a + c) / 2.0).abs() < 1e-9);
-    assert!(layout.y_to_px(0.0).is_none() && layout.y_to_px(-1.0).is_none());
     let img = render(&chart, 400, 300).unwrap();
-    let (cx, cy) = (
-        layout.x_to_px(1.0).unwrap().round() as i64,
-        b.round() as i64,
-    );
-    assert!(count_in(&img, &Rect::new(cx - 2, cy - 2, 5, 5), series_color(0)) > 0);
-
-    // Wide ranges still get powers of ten, just not every decade.
+    assert!(count(&img, series_color(0)) > 50);
     let wide = Chart {
         series: vec![Series::new("w", vec![(0.0, 1e-12), (1.0, 1e12)])],
         log_y: true,
         ..Chart::default()
     };
-    let l = Layout::compute(&wide, 300, 200).unwrap();
-    assert!(l.y.ticks.len() >= 2 && l.y.ticks.len() <= 10);
-    assert!(l.y.ticks.iter().all(|t| t.fract() == 0.0));
-    assert!(l.y.lo <= -12.0 && l.y.hi >= 12.0);
+    let img = render(&wide, 300, 200).unwrap();
+    assert!(count(&img, series_color(0)) > 20);
 }
 
 #[test]
@@ -308,7 +174,14 @@ fn charts_without_plottable_points_are_errors_naming_the_title() {
 #[test]
 fn too_small_images_are_errors() {
     let chart = flat_chart();
-    for (w, h) in [(0, 0), (10, 10), (40, 300), (400, 40), (1, 1000)] {
+    for (w, h) in [
+        (0, 0),
+        (10, 10),
+        (40, 300),
+        (400, 40),
+        (1, 1000),
+        (119, 400),
+    ] {
         let err = render(&chart, w, h).unwrap_err().to_string();
         assert!(err.contains("too small"), "{w}x{h}: {err}");
         assert!(err.contains("flat"), "{w}x{h}: {err}");
