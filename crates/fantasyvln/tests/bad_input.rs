@@ -36,26 +36,12 @@ fn fails_cleanly(args: &[&str]) -> String {
 
 /// `eval --agent oracle` of every episode of `data` into `out`.
 fn oracle_eval<'a>(data: &'a str, out: &'a str) -> Vec<&'a str> {
-    vec![
-        "eval", "--data", data, "--split", "all", "--agent", "oracle", "--out", out,
-    ]
+    common::eval_args(data, "oracle", out)
 }
 
 /// A one-scene embedded dataset with 16-px views.
 fn tiny_dataset(dir: &Path) {
-    common::sim_gen(
-        dir,
-        &[
-            "--scenes",
-            "1",
-            "--tasks-per-scene",
-            "1",
-            "--seed",
-            "3",
-            "--size",
-            "16",
-        ],
-    );
+    common::gen_dataset(dir, 1, 1, 3, &["--size", "16"]);
 }
 
 #[test]
@@ -275,8 +261,7 @@ fn counts_steps_sides_and_reals_of_flags_are_bounded() {
                 "i",
                 "--out",
                 "o",
-                "--max-minutes",
-                "-1",
+                "--max-minutes=-1",
             ],
             "--max-minutes",
         ),

@@ -36,21 +36,13 @@ fn vqvae() -> PathBuf {
     p
 }
 
-fn gen(dir: &Path, scenes: &str, tasks: &str, seed: &str) {
-    common::sim_gen(
+fn gen(dir: &Path, scenes: u32, tasks: u32, seed: u64) {
+    common::gen_dataset(
         dir,
-        &[
-            "--scenes",
-            scenes,
-            "--tasks-per-scene",
-            tasks,
-            "--seed",
-            seed,
-            "--size",
-            "64",
-            "--preset",
-            "small",
-        ],
+        scenes,
+        tasks,
+        seed,
+        &["--size", "64", "--preset", "small"],
     );
 }
 
@@ -58,7 +50,7 @@ fn gen(dir: &Path, scenes: &str, tasks: &str, seed: &str) {
 fn prepare_export_stats_and_bench() {
     let d = tempfile::tempdir().unwrap();
     let data = d.path().join("data");
-    gen(&data, "1", "2", "4");
+    gen(&data, 1, 2, 4);
     let out = d.path().join("samples");
     let o = run(&[
         "prepare",
@@ -181,52 +173,33 @@ fn prepare_export_stats_and_bench() {
     // bad flags and bad stores are clear errors
     let err = run_err(&["prepare", "export", "--samples", s(&data), "--out", s(&nc)]);
     assert!(err.contains("not a sample store"), "{err}");
-    let err = run_err(&[
-        "prepare",
-        "export",
-        "--samples",
-        s(&out),
-        "--out",
-        s(&nc),
-        "--format",
-        "llama",
-    ]);
-    assert!(err.contains("--format"), "{err}");
-    let err = run_err(&[
-        "prepare",
-        "export",
-        "--samples",
-        s(&out),
-        "--out",
-        s(&nc),
-        "--modes",
-        "cot",
-    ]);
-    assert!(err.contains("unknown mode"), "{err}");
-    let err = run_err(&[
-        "prepare",
-        "--data",
-        s(&data),
-        "--out",
-        s(&out),
-        "--vqvae",
-        s(&vqvae()),
-        "--var-scales",
-        "0-3",
-    ]);
-    assert!(err.contains("--var-scales"), "{err}");
-    let err = run_err(&[
-        "prepare",
-        "--data",
-        s(&data),
-        "--out",
-        s(&out),
-        "--vqvae",
-        s(&vqvae()),
-        "--annotator",
-        "openai",
-    ]);
-    assert!(err.contains("--endpoint"), "{err}");
+    for (flags, want) in [
+        (["--format", "llama"], "--format"),
+        (["--modes", "cot"], "unknown mode"),
+    ] {
+        let mut args = vec!["prepare", "export", "--samples", s(&out), "--out", s(&nc)];
+        args.extend(flags);
+        let err = run_err(&args);
+        assert!(err.contains(want), "{flags:?}: {err}");
+    }
+    let vq = vqvae();
+    for (flags, want) in [
+        (["--var-scales", "0-3"], "--var-scales"),
+        (["--annotator", "openai"], "--endpoint"),
+    ] {
+        let mut args = vec![
+            "prepare",
+            "--data",
+            s(&data),
+            "--out",
+            s(&out),
+            "--vqvae",
+            s(&vq),
+        ];
+        args.extend(flags);
+        let err = run_err(&args);
+        assert!(err.contains(want), "{flags:?}: {err}");
+    }
 }
 
 /// A local chat-completions server: answers every request with a valid `<think>` block after
@@ -305,7 +278,7 @@ fn start_server(answer_first: usize) -> Server {
 fn openai_run_killed_and_restarted_does_not_ask_twice() {
     let d = tempfile::tempdir().unwrap();
     let data = d.path().join("data");
-    gen(&data, "1", "1", "8");
+    gen(&data, 1, 1, 8);
     let out = d.path().join("samples");
     const FIRST: usize = 3;
     let server = start_server(FIRST);

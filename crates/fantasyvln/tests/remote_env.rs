@@ -9,7 +9,7 @@ use std::process::{Child, Command, Stdio};
 use serde_json::Value;
 
 mod common;
-use common::{run, run_err, sim_gen};
+use common::{run, run_err};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -88,19 +88,7 @@ fn eval(data: &Path, env: &str, out: &Path, extra: &[&str]) -> Vec<Value> {
 fn remote_env_eval_equals_in_process_eval() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("sim");
-    sim_gen(
-        &data,
-        &[
-            "--scenes",
-            "2",
-            "--tasks-per-scene",
-            "2",
-            "--seed",
-            "5",
-            "--size",
-            "64",
-        ],
-    );
+    common::gen_dataset(&data, 2, 2, 5, &["--size", "64"]);
     let served = sim_serve(&data);
     let ck = tmp.path().join("model");
     {
@@ -172,32 +160,11 @@ fn remote_env_eval_equals_in_process_eval() {
 fn a_remote_env_that_is_not_there_is_named() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("sim");
-    sim_gen(
-        &data,
-        &[
-            "--scenes",
-            "1",
-            "--tasks-per-scene",
-            "1",
-            "--seed",
-            "5",
-            "--size",
-            "32",
-        ],
-    );
-    let e = run_err(&[
-        "eval",
-        "--data",
-        s(&data),
-        "--split",
-        "all",
-        "--agent",
-        "oracle",
-        "--env",
-        "http://127.0.0.1:9",
-        "--out",
-        s(&tmp.path().join("o.jsonl")),
-    ]);
+    common::gen_dataset(&data, 1, 1, 5, &["--size", "32"]);
+    let out = tmp.path().join("o.jsonl");
+    let mut args = common::eval_args(s(&data), "oracle", s(&out));
+    args.extend(["--env", "http://127.0.0.1:9"]);
+    let e = run_err(&args);
     assert!(
         e.contains("http://127.0.0.1:9") && e.contains("fvln-env"),
         "{e}"

@@ -23,41 +23,13 @@ const WINDOW: (u32, u32) = (1280, 4000);
 /// A tiny dataset (3 scenes x 2 tasks, 64-px views) with oracle and random results.
 fn tiny_eval(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
     let data = dir.join("data");
-    run(&[
-        "sim",
-        "gen",
-        "--out",
-        s(&data),
-        "--scenes",
-        "3",
-        "--tasks-per-scene",
-        "2",
-        "--seed",
-        "11",
-        "--size",
-        "64",
-        "--preset",
-        "small",
-    ]);
+    common::gen_dataset(&data, 3, 2, 11, &["--size", "64", "--preset", "small"]);
     let mut out = Vec::new();
     for agent in ["oracle", "random"] {
         let r = dir.join(format!("results_{agent}.jsonl"));
-        run(&[
-            "eval",
-            "--data",
-            s(&data),
-            "--split",
-            "all",
-            "--agent",
-            agent,
-            "--seed",
-            "3",
-            "--jobs",
-            "2",
-            "--out",
-            s(&r),
-            "--json",
-        ]);
+        let mut args = common::eval_args(s(&data), agent, s(&r));
+        args.extend(["--seed", "3", "--jobs", "2", "--json"]);
+        run(&args);
         out.push(r);
     }
     (data, out.remove(0), out.remove(0))

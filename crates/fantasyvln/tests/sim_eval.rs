@@ -24,20 +24,9 @@ fn s(p: &Path) -> &str {
 }
 
 fn eval(data: &Path, agent: &str, out: &Path) -> Value {
-    let o = run(&[
-        "eval",
-        "--data",
-        s(data),
-        "--split",
-        "all",
-        "--agent",
-        agent,
-        "--seed",
-        "3",
-        "--out",
-        s(out),
-        "--json",
-    ]);
+    let mut args = common::eval_args(s(data), agent, s(out));
+    args.extend(["--seed", "3", "--json"]);
+    let o = run(&args);
     let v = json_of(&o);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(stderr.contains("APS"), "eval reports APS: {stderr}");
@@ -64,18 +53,7 @@ fn records(path: &Path) -> Vec<Value> {
 fn baseline_agents_on_a_fresh_embedded_dataset() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("sim");
-    run(&[
-        "sim",
-        "gen",
-        "--out",
-        s(&data),
-        "--scenes",
-        "3",
-        "--tasks-per-scene",
-        "2",
-        "--seed",
-        "11",
-    ]);
+    common::gen_dataset(&data, 3, 2, 11, &[]);
     assert!(data.join("task").is_dir() && data.join("episode_task").is_dir());
 
     // Oracle: the greedy geodesic expert from the expert start.

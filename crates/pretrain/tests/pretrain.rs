@@ -4,7 +4,7 @@
 use anyhow::Result;
 use candle_core::Device;
 use pretrain::{pretrain, Config, HouseViews};
-use umcot::navmodel::{build_batch, ModelSpec, NavModel, SeqInput};
+use umcot::navmodel::{ModelSpec, NavModel};
 use umcot::pretrain::{score_heldout, PretrainConfig, VIEWS_LINE};
 use umcot::train::RunOptions;
 
@@ -155,17 +155,7 @@ fn next_token_logits(nav: &mut NavModel, frames: &[&image::RgbImage]) -> Result<
     let (embeds, grids) = nav.embed_frames(frames)?;
     let enc = nav.encode(&prompt, &grids, None)?;
     let rows = [enc.input_ids.len() - 1];
-    let batch = build_batch(
-        nav,
-        &[SeqInput {
-            ids: &enc.input_ids,
-            grids: &grids,
-            image_embeds: Some(&embeds),
-            pixels: None,
-            rows: &rows,
-        }],
-    )?;
-    let logits = nav.gathered_logits(&batch, false)?;
+    let logits = nav.logits_at(&enc.input_ids, &grids, &embeds, &rows)?;
     Ok(logits
         .narrow(1, 0, umcot::navmodel::TINY_VOCAB)?
         .flatten_all()?

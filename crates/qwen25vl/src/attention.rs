@@ -696,16 +696,7 @@ mod tests {
     }
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
+        crate::check::max_abs_diff(a, b).unwrap() as f32
     }
 
     fn check(spans: AttnSpans, q: (usize, usize, usize, usize), k: (usize, usize, usize, usize)) {

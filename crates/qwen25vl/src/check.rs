@@ -72,6 +72,19 @@ impl CheckReport {
     }
 }
 
+/// The largest `|a - b|` over all elements, computed in f64 (exact for f32 and f64 inputs);
+/// tensors of different shapes are an error naming both shapes.
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
+    if a.dims() != b.dims() {
+        bail!("shape {:?} vs {:?}", a.dims(), b.dims());
+    }
+    Ok((a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?
+        .abs()?
+        .flatten_all()?
+        .max(0)?
+        .to_scalar::<f64>()?)
+}
+
 fn diff_stats(a: &Tensor, b: &Tensor) -> Result<(f32, f32)> {
     if a.dims() != b.dims() {
         bail!("shape {:?} vs expected {:?}", a.dims(), b.dims());

@@ -772,16 +772,7 @@ mod tests {
     }
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
+        crate::check::max_abs_diff(a, b).unwrap() as f32
     }
 
     /// Values and the gradients of `sum(w * f(vars))` for each var, through `f`.

@@ -22,16 +22,7 @@ fn roundtrip_dir() -> PathBuf {
 }
 
 fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
+    qwen25vl::check::max_abs_diff(a, b).unwrap() as f32
 }
 
 fn names() -> Vec<String> {

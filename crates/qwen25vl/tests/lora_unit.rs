@@ -8,18 +8,7 @@ use qwen25vl::trainable::Trainable;
 mod common;
 
 fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_dtype(DType::F64)
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap()
+    qwen25vl::check::max_abs_diff(a, b).unwrap()
 }
 
 fn layer(out: usize, inp: usize, bias: bool, dtype: DType) -> LoraLinear {

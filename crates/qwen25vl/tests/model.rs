@@ -52,16 +52,7 @@ fn logits_of(m: &Qwen25VL, fx: &Fx, mode: ForwardMode) -> Tensor {
 }
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a.to_dtype(DType::F32).unwrap() - b.to_dtype(DType::F32).unwrap())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
+    qwen25vl::check::max_abs_diff(a, b).unwrap() as f32
 }
 
 fn copy_fixture(

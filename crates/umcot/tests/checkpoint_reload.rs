@@ -9,9 +9,7 @@ use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::SeedableRng;
 use rand_distr::Distribution;
-use umcot::navmodel::{
-    build_batch, ModelSpec, NavModel, SeqInput, BASE_CONFIG_FILE, SPEC_FILE, TOKENIZER_FILE,
-};
+use umcot::navmodel::{ModelSpec, NavModel, BASE_CONFIG_FILE, SPEC_FILE, TOKENIZER_FILE};
 use umcot::{build_user_prompt, Mode, PromptInput};
 
 /// Token ids of a prompt about `frames` and the logits of the token after it.
@@ -28,18 +26,8 @@ fn ids_and_logits(nav: &mut NavModel, frames: &[&image::RgbImage]) -> Result<(Ve
     let (embeds, grids) = nav.embed_frames(frames)?;
     let enc = nav.encode(&prompt, &grids, None)?;
     let rows = [enc.input_ids.len() - 1];
-    let batch = build_batch(
-        nav,
-        &[SeqInput {
-            ids: &enc.input_ids,
-            grids: &grids,
-            image_embeds: Some(&embeds),
-            pixels: None,
-            rows: &rows,
-        }],
-    )?;
     let logits = nav
-        .gathered_logits(&batch, false)?
+        .logits_at(&enc.input_ids, &grids, &embeds, &rows)?
         .flatten_all()?
         .to_vec1()?;
     Ok((enc.input_ids, logits))

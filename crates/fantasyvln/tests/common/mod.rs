@@ -39,3 +39,27 @@ pub fn sim_gen(dir: &std::path::Path, extra: &[&str]) -> Output {
     args.extend_from_slice(extra);
     run(&args)
 }
+
+/// `fantasyvln sim gen` of `scenes` x `tasks` tasks from `seed` into `dir`, with `extra` flags
+/// (`--size`, `--preset`, ...), asserting success.
+pub fn gen_dataset(dir: &std::path::Path, scenes: u32, tasks: u32, seed: u64, extra: &[&str]) {
+    let (scenes, tasks, seed) = (scenes.to_string(), tasks.to_string(), seed.to_string());
+    let mut args = vec![
+        "--scenes",
+        &scenes,
+        "--tasks-per-scene",
+        &tasks,
+        "--seed",
+        &seed,
+    ];
+    args.extend_from_slice(extra);
+    sim_gen(dir, &args);
+}
+
+/// The arguments of `fantasyvln eval` of every episode (`--split all`) of `data` by `agent`
+/// into `out`; callers append their own flags.
+pub fn eval_args<'a>(data: &'a str, agent: &'a str, out: &'a str) -> Vec<&'a str> {
+    vec![
+        "eval", "--data", data, "--split", "all", "--agent", agent, "--out", out,
+    ]
+}

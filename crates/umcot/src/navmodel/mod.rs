@@ -237,18 +237,32 @@ impl NavModel {
             .iter()
             .position(|&a| a == enc.input_ids[t + 1])
             .context("an action id")?;
+        let logits = self
+            .logits_at(&enc.input_ids, &grids, &embeds, &[t])?
+            .to_vec2::<f32>()?;
+        Ok((truth, actions.map(|a| logits[0][a as usize])))
+    }
+
+    /// The logits `[rows.len(), vocab]` of one encoded sequence at positions `rows`, without
+    /// gradient; `embeds` are its images' merged embeddings ([`NavModel::embed_frames`]).
+    pub fn logits_at(
+        &mut self,
+        ids: &[u32],
+        grids: &[Grid],
+        embeds: &Tensor,
+        rows: &[usize],
+    ) -> Result<Tensor> {
         let batch = build_batch(
             self,
             &[SeqInput {
-                ids: &enc.input_ids,
-                grids: &grids,
-                image_embeds: Some(&embeds),
+                ids,
+                grids,
+                image_embeds: Some(embeds),
                 pixels: None,
-                rows: &[t],
+                rows,
             }],
         )?;
-        let logits = self.gathered_logits(&batch, false)?.to_vec2::<f32>()?;
-        Ok((truth, actions.map(|a| logits[0][a as usize])))
+        self.gathered_logits(&batch, false)
     }
 
     /// Number of merged vision tokens of one view.

@@ -14,15 +14,7 @@ const SIZE: (u32, u32) = (800, 480);
 
 /// Reads every record of a metrics file; a line that does not parse is an error naming it.
 pub fn read_metrics(path: &Path) -> Result<Vec<StepRecord>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| {
-            serde_json::from_str(l).with_context(|| format!("{} line {}", path.display(), i + 1))
-        })
-        .collect()
+    lhvln::format::io::read_jsonl(path)
 }
 
 /// The smoothing window for `n` steps: about 2% of the run, at least 1.
