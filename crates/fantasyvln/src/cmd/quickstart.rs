@@ -327,6 +327,8 @@ pub fn ensure_dataset(
     let tmp = parent.join(".data.tmp");
     let _ = std::fs::remove_dir_all(&tmp);
     housesim::dataset::generate(&tmp, &opts, &|_| {})?;
+    // Every file on disk before the rename publishes the folder (as for checkpoints).
+    durable::sync_tree(&tmp)?;
     std::fs::rename(&tmp, data)
         .with_context(|| format!("moving the dataset into {}", data.display()))?;
     Ok(())
