@@ -302,3 +302,45 @@ fn counts_steps_sides_and_reals_of_flags_are_bounded() {
     ]);
     assert!(e.contains("--seq x --batch"), "{e}");
 }
+
+#[test]
+fn every_long_job_refuses_an_output_in_use_naming_the_holder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    tiny_dataset(&data);
+    let held = tmp.path().join("held");
+    let _lock = durable::OutputLock::dir(&held, "test").unwrap();
+    let pid = std::process::id().to_string();
+    let vqvae = fixtures().join("var/vqvae.pth");
+    let jobs: [&[&str]; 3] = [
+        &[
+            "prepare",
+            "--data",
+            s(&data),
+            "--split",
+            "all",
+            "--out",
+            s(&held),
+            "--vqvae",
+            s(&vqvae),
+            "--var-schedule",
+            "1,2,3,4",
+        ],
+        &["pretrain", "--out", s(&held), "--steps", "1"],
+        &[
+            "ablation",
+            "--out",
+            s(&held),
+            "--tables",
+            "3",
+            "--seeds",
+            "0",
+            "--steps",
+            "1",
+        ],
+    ];
+    for args in jobs {
+        let e = fails_cleanly(args);
+        assert!(e.contains("in use") && e.contains(&pid), "{args:?}: {e}");
+    }
+}
