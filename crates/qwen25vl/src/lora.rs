@@ -161,6 +161,22 @@ impl LoraAdapter {
     }
 }
 
+/// The linear layer at `vb`'s path: `weight` `[out, inp]` and, with `bias`, `bias` `[out]`.
+pub fn linear(
+    vb: &candle_nn::VarBuilder,
+    out: usize,
+    inp: usize,
+    bias: bool,
+) -> anyhow::Result<LoraLinear> {
+    let weight = vb.get((out, inp), "weight")?;
+    let bias = if bias {
+        Some(vb.get(out, "bias")?)
+    } else {
+        None
+    };
+    Ok(LoraLinear::new(weight, bias))
+}
+
 /// A linear layer `x W^T + b`, optionally with a LoRA adapter.
 #[derive(Debug, Clone)]
 pub struct LoraLinear {

@@ -3,7 +3,7 @@
 
 use crate::attention::AttnSpans;
 use crate::config::Config;
-use crate::lora::LoraLinear;
+use crate::lora::{linear, LoraLinear};
 use crate::ops::{self, ForwardMode};
 use crate::rope::{self, MRope, RopeIndex};
 use crate::text::{KvCache, TextModel};
@@ -11,6 +11,7 @@ use crate::vision::{Grid, VisionModel};
 use crate::weights::Weights;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
 use std::path::Path;
 
 /// Inputs of one forward pass.
@@ -45,13 +46,12 @@ impl Qwen25VL {
     pub fn load(dir: &Path, dtype: DType, device: &Device) -> Result<Self> {
         let cfg = Config::from_path(dir)?;
         let w = Weights::from_dir(dir, dtype, device)?;
-        Self::from_weights(&cfg, &w)
-            .with_context(|| format!("loading model from {}", dir.display()))
+        Self::from_weights(&cfg, w).with_context(|| format!("loading model from {}", dir.display()))
     }
 
     /// Seeded random weights (std 0.02) for benchmarks and tests.
     pub fn random(cfg: &Config, seed: u64, dtype: DType, device: &Device) -> Result<Self> {
-        Self::from_weights(cfg, &Weights::random(seed, 0.02, dtype, device))
+        Self::from_weights(cfg, Weights::random(seed, 0.02, dtype, device))
     }
 
     /// Seeded random weights with the spread `init`.
@@ -62,24 +62,26 @@ impl Qwen25VL {
         dtype: DType,
         device: &Device,
     ) -> Result<Self> {
-        Self::from_weights(cfg, &Weights::random_init(seed, init, dtype, device))
+        Self::from_weights(cfg, Weights::random_init(seed, init, dtype, device))
     }
 
     /// Builds the model from a weight store.
-    pub fn from_weights(cfg: &Config, w: &Weights) -> Result<Self> {
+    pub fn from_weights(cfg: &Config, w: Weights) -> Result<Self> {
+        Self::from_var_builder(cfg, &w.into_var_builder())
+    }
+
+    /// Builds the model from `vb`, whose paths are the hub key names (`visual.*`, `model.*`,
+    /// `lm_head.weight`), as candle-transformers' models do.
+    pub fn from_var_builder(cfg: &Config, vb: &VarBuilder) -> Result<Self> {
         cfg.validate()?;
-        let visual = VisionModel::load(w, &cfg.vision)?;
-        let model = TextModel::load(w, &cfg.text)?;
+        let visual = VisionModel::load(&vb.pp("visual"), &cfg.vision)?;
+        let model = TextModel::load(&vb.pp("model"), &cfg.text)?;
         let t = &cfg.text;
-        let has_head = !w.is_random() && w.contains("lm_head.weight");
         let (lm_head, tied) = if t.tie_word_embeddings {
             (LoraLinear::new(model.embed_tokens.clone(), None), true)
-        } else if has_head || w.is_random() {
+        } else if vb.contains_tensor("lm_head.weight") {
             (
-                LoraLinear::new(
-                    w.get("lm_head.weight", &[t.vocab_size, t.hidden_size])?,
-                    None,
-                ),
+                linear(&vb.pp("lm_head"), t.vocab_size, t.hidden_size, false)?,
                 false,
             )
         } else {

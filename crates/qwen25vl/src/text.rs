@@ -3,12 +3,12 @@
 
 use crate::attention::{self, AttnSpans};
 use crate::config::TextConfig;
-use crate::lora::LoraLinear;
+use crate::lora::{linear, LoraLinear};
 use crate::ops::{self, ForwardMode};
 use crate::rope::RopeTables;
-use crate::weights::Weights;
 use anyhow::{bail, Result};
 use candle_core::{DType, Tensor};
+use candle_nn::VarBuilder;
 
 /// Query rows per chunk of the chunked causal attention of long inference prompts (used when
 /// the prompt has at least twice as many positions).
@@ -136,19 +136,10 @@ pub struct TextModel {
     cfg: TextConfig,
 }
 
-fn lin(w: &Weights, path: &str, out: usize, inp: usize, bias: bool) -> Result<LoraLinear> {
-    let weight = w.get(&format!("{path}.weight"), &[out, inp])?;
-    let bias = if bias {
-        Some(w.get(&format!("{path}.bias"), &[out])?)
-    } else {
-        None
-    };
-    Ok(LoraLinear::new(weight, bias))
-}
-
 impl TextModel {
-    /// Loads the decoder (hub names `model.*`).
-    pub fn load(w: &Weights, cfg: &TextConfig) -> Result<Self> {
+    /// Loads the decoder from `vb` at the checkpoint's `model` prefix (`embed_tokens`,
+    /// `layers.{i}.*`, `norm`).
+    pub fn load(vb: &VarBuilder, cfg: &TextConfig) -> Result<Self> {
         let h = cfg.hidden_size;
         let hd = cfg.head_dim();
         let (nh, nkv, inter) = (
@@ -156,31 +147,31 @@ impl TextModel {
             cfg.num_key_value_heads,
             cfg.intermediate_size,
         );
-        let embed_tokens = w.get("model.embed_tokens.weight", &[cfg.vocab_size, h])?;
+        let embed_tokens = vb.pp("embed_tokens").get((cfg.vocab_size, h), "weight")?;
         let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
         for i in 0..cfg.num_hidden_layers {
-            let p = format!("model.layers.{i}");
+            let l = vb.pp("layers").pp(i);
+            let (attn, mlp) = (l.pp("self_attn"), l.pp("mlp"));
             layers.push(DecoderLayer {
-                input_layernorm: w.get(&format!("{p}.input_layernorm.weight"), &[h])?,
-                post_attention_layernorm: w
-                    .get(&format!("{p}.post_attention_layernorm.weight"), &[h])?,
+                input_layernorm: l.pp("input_layernorm").get(h, "weight")?,
+                post_attention_layernorm: l.pp("post_attention_layernorm").get(h, "weight")?,
                 self_attn: Attention {
-                    q_proj: lin(w, &format!("{p}.self_attn.q_proj"), nh * hd, h, true)?,
-                    k_proj: lin(w, &format!("{p}.self_attn.k_proj"), nkv * hd, h, true)?,
-                    v_proj: lin(w, &format!("{p}.self_attn.v_proj"), nkv * hd, h, true)?,
-                    o_proj: lin(w, &format!("{p}.self_attn.o_proj"), h, nh * hd, false)?,
+                    q_proj: linear(&attn.pp("q_proj"), nh * hd, h, true)?,
+                    k_proj: linear(&attn.pp("k_proj"), nkv * hd, h, true)?,
+                    v_proj: linear(&attn.pp("v_proj"), nkv * hd, h, true)?,
+                    o_proj: linear(&attn.pp("o_proj"), h, nh * hd, false)?,
                     num_heads: nh,
                     num_kv_heads: nkv,
                     head_dim: hd,
                 },
                 mlp: Mlp {
-                    gate_proj: lin(w, &format!("{p}.mlp.gate_proj"), inter, h, false)?,
-                    up_proj: lin(w, &format!("{p}.mlp.up_proj"), inter, h, false)?,
-                    down_proj: lin(w, &format!("{p}.mlp.down_proj"), h, inter, false)?,
+                    gate_proj: linear(&mlp.pp("gate_proj"), inter, h, false)?,
+                    up_proj: linear(&mlp.pp("up_proj"), inter, h, false)?,
+                    down_proj: linear(&mlp.pp("down_proj"), h, inter, false)?,
                 },
             });
         }
-        let norm = w.get("model.norm.weight", &[h])?;
+        let norm = vb.pp("norm").get(h, "weight")?;
         Ok(Self {
             embed_tokens,
             layers,

@@ -4,11 +4,11 @@
 //! RMSNorm, SwiGLU MLP with bias, and the PatchMerger (exact-erf GELU).
 
 use crate::config::VisionConfig;
-use crate::lora::LoraLinear;
+use crate::lora::{linear, LoraLinear};
 use crate::ops::{self, ForwardMode};
-use crate::weights::Weights;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
 
 /// One image's grid in patches: `[t, h, w]` (`image_grid_thw` row).
 pub type Grid = [usize; 3];
@@ -144,74 +144,50 @@ pub struct VisionModel {
     inv_freq: Vec<f32>,
 }
 
-fn lin(w: &Weights, path: &str, out: usize, inp: usize, bias: bool) -> Result<LoraLinear> {
-    let weight = w.get(&format!("{path}.weight"), &[out, inp])?;
-    let bias = if bias {
-        Some(w.get(&format!("{path}.bias"), &[out])?)
-    } else {
-        None
-    };
-    Ok(LoraLinear::new(weight, bias))
-}
-
 const EPS: f64 = 1e-6;
 
 impl VisionModel {
-    /// Loads the tower from `w` (hub names `visual.*`).
-    pub fn load(w: &Weights, cfg: &VisionConfig) -> Result<Self> {
+    /// Loads the tower from `vb` at the checkpoint's `visual` prefix (`patch_embed.proj`,
+    /// `blocks.{i}.*`, `merger.*`).
+    pub fn load(vb: &VarBuilder, cfg: &VisionConfig) -> Result<Self> {
         let hid = cfg.hidden_size;
-        let pe = w.get(
-            "visual.patch_embed.proj.weight",
-            &[
+        let pe = vb.pp("patch_embed").pp("proj").get(
+            (
                 hid,
                 cfg.in_channels,
                 cfg.temporal_patch_size,
                 cfg.patch_size,
                 cfg.patch_size,
-            ],
+            ),
+            "weight",
         )?;
         let patch_embed = LoraLinear::new(pe.reshape((hid, cfg.patch_dim()))?, None);
+        let inter = cfg.intermediate_size;
         let mut blocks = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
-            let p = format!("visual.blocks.{i}");
+            let b = vb.pp("blocks").pp(i);
+            let (attn, mlp) = (b.pp("attn"), b.pp("mlp"));
             blocks.push(VisionBlock {
-                norm1: w.get(&format!("{p}.norm1.weight"), &[hid])?,
-                norm2: w.get(&format!("{p}.norm2.weight"), &[hid])?,
+                norm1: b.pp("norm1").get(hid, "weight")?,
+                norm2: b.pp("norm2").get(hid, "weight")?,
                 attn: VisionAttention {
-                    qkv: lin(w, &format!("{p}.attn.qkv"), 3 * hid, hid, true)?,
-                    proj: lin(w, &format!("{p}.attn.proj"), hid, hid, true)?,
+                    qkv: linear(&attn.pp("qkv"), 3 * hid, hid, true)?,
+                    proj: linear(&attn.pp("proj"), hid, hid, true)?,
                     num_heads: cfg.num_heads,
                 },
                 mlp: VisionMlp {
-                    gate_proj: lin(
-                        w,
-                        &format!("{p}.mlp.gate_proj"),
-                        cfg.intermediate_size,
-                        hid,
-                        true,
-                    )?,
-                    up_proj: lin(
-                        w,
-                        &format!("{p}.mlp.up_proj"),
-                        cfg.intermediate_size,
-                        hid,
-                        true,
-                    )?,
-                    down_proj: lin(
-                        w,
-                        &format!("{p}.mlp.down_proj"),
-                        hid,
-                        cfg.intermediate_size,
-                        true,
-                    )?,
+                    gate_proj: linear(&mlp.pp("gate_proj"), inter, hid, true)?,
+                    up_proj: linear(&mlp.pp("up_proj"), inter, hid, true)?,
+                    down_proj: linear(&mlp.pp("down_proj"), hid, inter, true)?,
                 },
             });
         }
         let mhid = hid * cfg.merge_unit();
+        let m = vb.pp("merger");
         let merger = PatchMerger {
-            ln_q: w.get("visual.merger.ln_q.weight", &[hid])?,
-            mlp0: lin(w, "visual.merger.mlp.0", mhid, mhid, true)?,
-            mlp2: lin(w, "visual.merger.mlp.2", cfg.out_hidden_size, mhid, true)?,
+            ln_q: m.pp("ln_q").get(hid, "weight")?,
+            mlp0: linear(&m.pp("mlp").pp(0), mhid, mhid, true)?,
+            mlp2: linear(&m.pp("mlp").pp(2), cfg.out_hidden_size, mhid, true)?,
         };
         let dim = cfg.head_dim() / 2;
         let inv_freq = (0..dim)

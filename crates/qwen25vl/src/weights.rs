@@ -4,10 +4,15 @@
 //! weights for benchmarks and tests.
 //!
 //! Callers always ask for the **hub** name; [`Weights`] maps it to the name present in the files.
+//! The model reads it through a candle [`VarBuilder`] ([`Weights::into_var_builder`]), whose
+//! paths (`vb.pp("model").pp("layers").pp(0)`, ...) are those hub names, as candle-transformers'
+//! models read theirs.
 
 use anyhow::{anyhow, bail, Context, Result};
 use candle_core::safetensors::MmapedSafetensors;
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::VarBuilder;
 use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
@@ -267,6 +272,45 @@ impl Weights {
                 Ok(Tensor::from_vec(data, shape, &self.device)?.to_dtype(self.dtype)?)
             }
         }
+    }
+}
+
+impl Weights {
+    /// This store as a [`VarBuilder`] at the root: `vb.pp("model").pp("layers").pp(0)` and so
+    /// on address the hub names, as in candle-transformers.
+    pub fn into_var_builder(self) -> VarBuilder<'static> {
+        let (dtype, device) = (self.dtype, self.device.clone());
+        VarBuilder::from_backend(Box::new(self), dtype, device)
+    }
+}
+
+/// The store behind a [`VarBuilder`]: names are hub keys, shapes are checked, errors name the
+/// key and the files.
+impl SimpleBackend for Weights {
+    fn get(
+        &self,
+        shape: Shape,
+        name: &str,
+        _hints: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let t = Weights::get(self, name, shape.dims())
+            .map_err(|e| candle_core::Error::Msg(format!("{e:#}")))?;
+        t.to_dtype(dtype)?.to_device(dev)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        match &self.source {
+            Source::Files { st, .. } => st.load(&self.file_key(name), dev)?.to_dtype(dtype),
+            Source::Random { .. } => Err(candle_core::Error::Msg(format!(
+                "random weights need a shape: `{name}`"
+            ))),
+        }
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.contains(name)
     }
 }
 
