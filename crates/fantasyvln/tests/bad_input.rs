@@ -36,26 +36,12 @@ fn fails_cleanly(args: &[&str]) -> String {
 
 /// `eval --agent oracle` of every episode of `data` into `out`.
 fn oracle_eval<'a>(data: &'a str, out: &'a str) -> Vec<&'a str> {
-    vec![
-        "eval", "--data", data, "--split", "all", "--agent", "oracle", "--out", out,
-    ]
+    common::eval_args(data, "oracle", out)
 }
 
 /// A one-scene embedded dataset with 16-px views.
 fn tiny_dataset(dir: &Path) {
-    common::sim_gen(
-        dir,
-        &[
-            "--scenes",
-            "1",
-            "--tasks-per-scene",
-            "1",
-            "--seed",
-            "3",
-            "--size",
-            "16",
-        ],
-    );
+    common::gen_dataset(dir, 1, 1, 3, &["--size", "16"]);
 }
 
 #[test]
@@ -215,4 +201,146 @@ fn impossible_records_and_non_finite_settings_are_refused() {
         e.contains("train.lr = NaN") && e.contains("train.toml"),
         "{e}"
     );
+}
+
+#[test]
+fn counts_steps_sides_and_reals_of_flags_are_bounded() {
+    let cases: &[(&[&str], &str)] = &[
+        (
+            &[
+                "var",
+                "recon",
+                "--vqvae",
+                "v.pth",
+                "--out",
+                "o.png",
+                "--tile",
+                "1000000000",
+                "i.png",
+            ],
+            "--tile",
+        ),
+        (
+            &[
+                "var",
+                "recon",
+                "--vqvae",
+                "v.pth",
+                "--out",
+                "o.png",
+                "--top-k",
+                "1000000000000",
+                "i.png",
+            ],
+            "--top-k",
+        ),
+        (
+            &[
+                "var", "recon", "--vqvae", "v.pth", "--out", "o.png", "--top-p", "nan", "i.png",
+            ],
+            "--top-p",
+        ),
+        (
+            &[
+                "var",
+                "train",
+                "--images",
+                "i",
+                "--out",
+                "o",
+                "--steps",
+                "1000000000000",
+            ],
+            "--steps",
+        ),
+        (
+            &[
+                "var",
+                "train",
+                "--images",
+                "i",
+                "--out",
+                "o",
+                "--max-minutes=-1",
+            ],
+            "--max-minutes",
+        ),
+        (
+            &[
+                "var",
+                "bench",
+                "--vqvae",
+                "v.pth",
+                "--images",
+                "1000000000000",
+            ],
+            "--images",
+        ),
+        (
+            &["train", "bench", "--preset", "tiny", "--seq", "100000000"],
+            "--seq",
+        ),
+        (
+            &["prepare", "--data", "d", "--out", "o", "--timeout-s", "inf"],
+            "--timeout-s",
+        ),
+        (
+            &["pretrain", "--out", "o", "--steps", "1000000000000"],
+            "--steps",
+        ),
+    ];
+    for (args, flag) in cases {
+        let e = fails_cleanly(args);
+        assert!(
+            e.contains(flag) && e.contains("out of range"),
+            "{args:?}: {e}"
+        );
+    }
+    // A product of bounded flags is bounded too: the benchmark's tokens per step.
+    let e = fails_cleanly(&[
+        "train", "bench", "--preset", "tiny", "--seq", "1000000", "--batch", "1000000",
+    ]);
+    assert!(e.contains("--seq x --batch"), "{e}");
+}
+
+#[test]
+fn every_long_job_refuses_an_output_in_use_naming_the_holder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    tiny_dataset(&data);
+    let held = tmp.path().join("held");
+    let _lock = durable::OutputLock::dir(&held, "test").unwrap();
+    let pid = std::process::id().to_string();
+    let vqvae = fixtures().join("var/vqvae.pth");
+    let jobs: [&[&str]; 3] = [
+        &[
+            "prepare",
+            "--data",
+            s(&data),
+            "--split",
+            "all",
+            "--out",
+            s(&held),
+            "--vqvae",
+            s(&vqvae),
+            "--var-schedule",
+            "1,2,3,4",
+        ],
+        &["pretrain", "--out", s(&held), "--steps", "1"],
+        &[
+            "ablation",
+            "--out",
+            s(&held),
+            "--tables",
+            "3",
+            "--seeds",
+            "0",
+            "--steps",
+            "1",
+        ],
+    ];
+    for args in jobs {
+        let e = fails_cleanly(args);
+        assert!(e.contains("in use") && e.contains(&pid), "{args:?}: {e}");
+    }
 }

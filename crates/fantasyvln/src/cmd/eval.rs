@@ -40,7 +40,7 @@ pub struct Args {
     no_frame_cache: bool,
     /// Decoding temperature of the policy: 0 (default) takes the arg-max action, above 0 samples
     /// from the learnt distribution (seeded by `--seed`, the episode and the call).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = super::flags::non_negative)]
     temperature: f64,
     /// Actions of each decided chunk the policy executes before it calls the model again, 1 to
     /// 5 (5, the paper: the whole chunk open loop; 1 re-plans after every action).
