@@ -806,14 +806,35 @@ fn a_run_that_goes_non_finite_stops_naming_the_step_and_writes_no_checkpoint() -
     assert_eq!(checkpoint_steps(&ckpts)?, before);
     assert_eq!(losses(&cfg.train.out.join("metrics.jsonl"))?.len(), 2);
 
-    // Tolerating one non-finite step skips its update; the next one stops the run, and the last
-    // step of the schedule (which always saves) is never reached.
+    // Tolerating one non-finite step skips its update (its checkpoint holds the unchanged,
+    // finite weights); the next one stops the run, and the last step of the schedule (which
+    // always saves) is never reached.
     cfg.train.max_nonfinite_steps = 1;
     let e = err_of(train(&cfg, resume_opts(true)));
     assert!(
         e.contains("training diverged at step 4") && e.contains("max_nonfinite_steps = 1"),
         "{e}"
     );
-    assert_eq!(checkpoint_steps(&ckpts)?, before);
+    assert_eq!(
+        checkpoint_steps(&ckpts)?,
+        ["step-00000001", "step-00000002", "step-00000003"]
+    );
+    let dev = candle_core::Device::Cpu;
+    let adapter = |step: &str| {
+        candle_core::safetensors::load(
+            ckpts.join(step).join("model/adapter_model.safetensors"),
+            &dev,
+        )
+    };
+    let (two, three) = (adapter("step-00000002")?, adapter("step-00000003")?);
+    assert_eq!(two.len(), three.len());
+    for (name, t) in &two {
+        let d = (t - &three[name])?.abs()?.flatten_all()?.max(0)?;
+        assert_eq!(
+            d.to_scalar::<f32>()?,
+            0.0,
+            "{name} changed in a skipped step"
+        );
+    }
     Ok(())
 }

@@ -292,7 +292,10 @@ fn tiny_training_lowers_the_loss_and_round_trips_through_safetensors() {
         panic!("a run with lr 1e30 trained to the end");
     };
     let e = format!("{e:#}");
-    assert!(e.contains("diverged at step") && e.contains("1e30"), "{e}");
+    assert!(
+        e.contains("diverged at step") && e.contains("lower --lr"),
+        "{e}"
+    );
     // Continuing from the saved weights starts at the trained loss, not at the random one.
     let mut cont = Vec::new();
     train(
