@@ -130,7 +130,13 @@ pub(super) fn mode_batch(
     let weights: Vec<f32> = targets
         .iter()
         .zip(&reasoning)
-        .map(|(&t, &r)| if t == stop && r == 0.0 { stop_weight } else { 1.0 })
+        .map(|(&t, &r)| {
+            if t == stop && r == 0.0 {
+                stop_weight
+            } else {
+                1.0
+            }
+        })
         .collect();
     Ok(ModeBatch {
         mode,
