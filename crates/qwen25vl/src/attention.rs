@@ -11,7 +11,7 @@
 //! Other devices and dtypes use [`attention_composed`]: the same spans turned into an additive
 //! mask over candle ops that have a backward (the CUDA build's path until a kernel exists).
 
-use crate::kernels::{exp_in_place, f32_slice, matmul};
+use crate::kernels::{exp_shifted, exp_shifted_sum, f32_slice, matmul};
 use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -205,10 +205,33 @@ fn fused_rows(
         scale: scale as f32,
     };
     Ok(Some(q.contiguous()?.apply_op3(
-        &k.contiguous()?,
-        &v.contiguous()?,
+        &row_blocks(k)?,
+        &row_blocks(v)?,
         op,
     )?))
+}
+
+/// `t` `(B, Hkv, Lk, D)` as the fused forward reads it: every `(item, head)` block a run of
+/// contiguous rows of `D`, the blocks at any stride. A KV cache narrowed to its filled
+/// positions already is one, so decoding does not copy the whole cache every step.
+fn row_blocks(t: &Tensor) -> Result<Tensor> {
+    let (_, _, lk, d) = t.dims4()?;
+    let st = t.stride();
+    if (st[3] == 1 || d == 1) && (st[2] == d || lk == 1) {
+        Ok(t.clone())
+    } else {
+        t.contiguous()
+    }
+}
+
+/// The storage of a [`row_blocks`] tensor from its start, with the strides of its item and
+/// head axes: block `(bi, h)` starts at `bi * strides[0] + h * strides[1]`.
+fn blocks_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<(&'a [f32], [usize; 2])> {
+    let CpuStorage::F32(v) = s else {
+        candle_core::bail!("{what}: expected f32");
+    };
+    let st = l.stride();
+    Ok((&v[l.start_offset()..], [st[0], st[1]]))
 }
 
 /// [`attention`] composed of candle ops (the fallback for non-CPU or non-f32 tensors, and the
@@ -289,65 +312,62 @@ fn tile_probs(
     let nk = keys.len();
     for (i, row) in s.chunks_mut(nk).enumerate() {
         let t = t0 + i;
-        // The row's visible keys as up to two disjoint, ordered ranges relative to the tile.
-        let mut vis: Vec<std::ops::Range<usize>> = spans
-            .ranges(b, t)
-            .into_iter()
-            .map(|r| {
-                r.start.max(keys.start).min(keys.end) - keys.start
-                    ..r.end.max(keys.start).min(keys.end) - keys.start
-            })
-            .filter(|r| !r.is_empty())
-            .collect();
-        vis.sort_by_key(|r| r.start);
-        if vis.len() == 2 && vis[1].start <= vis[0].end {
-            let end = vis[0].end.max(vis[1].end);
-            vis[0].end = end;
-            vis.pop();
+        // The row's visible keys as up to two disjoint, ordered ranges relative to the tile
+        // (no allocation: this runs once per query row and tile).
+        let clip = |r: std::ops::Range<usize>| {
+            r.start.max(keys.start).min(keys.end) - keys.start
+                ..r.end.max(keys.start).min(keys.end) - keys.start
+        };
+        let [r0, r1] = spans.ranges(b, t).map(clip);
+        let (mut a, mut c) = if r1.start < r0.start { (r1, r0) } else { (r0, r1) };
+        if a.is_empty() {
+            a = std::mem::replace(&mut c, 0..0);
+        } else if !c.is_empty() && c.start <= a.end {
+            a.end = a.end.max(c.end);
+            c = 0..0;
         }
+        let vis = [a, c];
+        let vis = &vis[..vis.iter().filter(|r| !r.is_empty()).count()];
         // Everything outside the visible ranges has probability 0.
         let mut from = 0;
-        for r in &vis {
+        for r in vis {
             row[from..r.start].fill(0.0);
             from = r.end;
         }
         row[from..].fill(0.0);
+        // The forward's sum of exp(x - m) over the row, reused as the normaliser.
+        let mut total = 0f32;
         let lse = match lse_in {
             Some(f) => f(t),
             None if vis.is_empty() => f32::NEG_INFINITY,
             None => {
                 let m = vis
                     .iter()
-                    .flat_map(|r| row[r.clone()].iter().copied())
+                    .map(|r| crate::kernels::max(&row[r.clone()]))
                     .fold(f32::NEG_INFINITY, f32::max);
                 if m == f32::NEG_INFINITY {
                     f32::NEG_INFINITY
                 } else {
-                    m + vis
+                    total = vis
                         .iter()
-                        .map(|r| {
-                            let part = &mut row[r.clone()];
-                            part.iter_mut().for_each(|x| *x -= m);
-                            exp_in_place(part);
-                            part.iter().sum::<f32>()
-                        })
-                        .sum::<f32>()
-                        .ln()
+                        .map(|r| exp_shifted_sum(&mut row[r.clone()], m))
+                        .sum();
+                    m + total.ln()
                 }
             }
         };
         if lse == f32::NEG_INFINITY {
             row.fill(0.0);
         } else if lse_in.is_some() {
-            for r in &vis {
-                let part = &mut row[r.clone()];
-                part.iter_mut().for_each(|x| *x -= lse);
-                exp_in_place(part);
+            for r in vis {
+                exp_shifted(&mut row[r.clone()], lse);
             }
         } else {
             // The row holds exp(x - m) already: divide by their sum.
-            let inv = 1.0 / row.iter().sum::<f32>();
-            row.iter_mut().for_each(|x| *x *= inv);
+            let inv = 1.0 / total;
+            for r in vis {
+                row[r.clone()].iter_mut().for_each(|x| *x *= inv);
+            }
         }
         lse_out(t, lse);
     }
@@ -368,8 +388,8 @@ impl CustomOp3 for FusedAttention {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let q = f32_slice(s1, l1, "fused attention q")?;
-        let k = f32_slice(s2, l2, "fused attention k")?;
-        let v = f32_slice(s3, l3, "fused attention v")?;
+        let (k, kst) = blocks_slice(s2, l2, "fused attention k")?;
+        let (v, vst) = blocks_slice(s3, l3, "fused attention v")?;
         let [b, h, l, d] = <[usize; 4]>::try_from(l1.dims())
             .map_err(|_| candle_core::Error::Msg("fused attention: q must have rank 4".into()))?;
         let dims = Dims {
@@ -401,7 +421,10 @@ impl CustomOp3 for FusedAttention {
             .zip(chunks)
             .for_each(|((bh, t0, t1), o)| {
                 let (bi, head) = (bh / h, bh % h);
-                let kvo = (bi * dims.hkv + head / rep) * dims.lk * d;
+                let (ko, vo) = (
+                    bi * kst[0] + (head / rep) * kst[1],
+                    bi * vst[0] + (head / rep) * vst[1],
+                );
                 let keys = tile_keys(&self.spans, bi, t0, t1);
                 let (rows, nk) = (t1 - t0, keys.len());
                 if nk == 0 {
@@ -411,8 +434,8 @@ impl CustomOp3 for FusedAttention {
                     return;
                 }
                 let qt = &q[(bh * l + t0) * d..(bh * l + t1) * d];
-                let kt = &k[kvo + keys.start * d..kvo + keys.end * d];
-                let vt = &v[kvo + keys.start * d..kvo + keys.end * d];
+                let kt = &k[ko + keys.start * d..ko + keys.end * d];
+                let vt = &v[vo + keys.start * d..vo + keys.end * d];
                 // S = Q K^T (K^T: element (c, j) = kt[j * d + c]).
                 let mut sc = vec![0f32; rows * nk];
                 matmul(
@@ -729,6 +752,24 @@ mod tests {
             (1, 2, 150, 16),
             (1, 1, 150, 16),
         );
+    }
+
+    /// Keys and values read in place from a larger buffer (a KV cache narrowed to its filled
+    /// positions, two items, GQA): the same output as from contiguous copies, which the
+    /// composed path gets.
+    #[test]
+    fn fused_reads_narrowed_cache_blocks_in_place() -> Result<()> {
+        let (b, h, hkv, l, past, cap, d) = (2, 4, 2, 3, 6, 16, 8);
+        let q = randn((b, h, l, d), 5)?;
+        let kc = randn((b, hkv, cap, d), 6)?.narrow(2, 0, past + l)?;
+        let vc = randn((b, hkv, cap, d), 7)?.narrow(2, 0, past + l)?;
+        assert!(!kc.is_contiguous());
+        let spans = AttnSpans::causal(b, l, past);
+        let fused = attention(&q, &kc, &vc, &spans, 0.3)?;
+        let composed = attention_composed(&q, &kc.contiguous()?, &vc.contiguous()?, &spans, 0.3)?;
+        let e = max_diff(&fused, &composed);
+        assert!(e < 2e-6, "narrowed cache: fused vs composed differ by {e}");
+        Ok(())
     }
 
     /// Packed sequences (block-diagonal causal), windows, and two-range spans.

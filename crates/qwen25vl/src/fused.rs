@@ -11,7 +11,7 @@
 //! [`enabled`] says when they apply (CPU, f32, `FANTASYVLN_FUSED` not `off`); elsewhere the
 //! callers keep the composed candle ops, which the tests compare these against.
 
-use crate::kernels::{exp_in_place, f32_slice, matmul, with_f32, with_f32s};
+use crate::kernels::{self, exp_in_place, f32_slice, matmul, with_f32, with_f32s};
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape};
 use candle_core::{Tensor, D};
 use rayon::prelude::*;
@@ -504,17 +504,14 @@ impl CustomOp1 for LogSoftmaxOp {
         y.par_chunks_mut(n * rows).for_each(|chunk| {
             let mut e = vec![0f32; n];
             for row in chunk.chunks_mut(n) {
-                let m = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let m = kernels::max(row);
                 if m == f32::NEG_INFINITY {
                     // Every entry -inf: as the composition, NaN.
                     row.fill(f32::NAN);
                     continue;
                 }
-                for (o, &v) in e.iter_mut().zip(row.iter()) {
-                    *o = v - m;
-                }
-                exp_in_place(&mut e);
-                let lse = m + e.iter().sum::<f32>().ln();
+                e.copy_from_slice(row);
+                let lse = m + kernels::exp_shifted_sum(&mut e, m).ln();
                 row.iter_mut().for_each(|v| *v -= lse);
             }
         });
@@ -532,7 +529,7 @@ impl CustomOp1 for LogSoftmaxOp {
                 .for_each(|(dc, gc)| {
                     exp_in_place(dc);
                     for (dr, gr) in dc.chunks_mut(n).zip(gc.chunks(n)) {
-                        let sum: f32 = gr.iter().sum();
+                        let sum = kernels::sum(gr);
                         for (d, &gg) in dr.iter_mut().zip(gr) {
                             *d = gg - *d * sum;
                         }
@@ -547,6 +544,122 @@ impl CustomOp1 for LogSoftmaxOp {
 /// Log-softmax over the last dimension as one fused node (with its backward).
 pub fn log_softmax(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(LogSoftmaxOp)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Cross-entropy
+
+/// Per-row weighted cross-entropy of logits `(N, V)` against fixed targets: the output `(N, 3)`
+/// holds, per row, the weighted loss `w (lse - x[target])`, the arg-max (as f32: exact for any
+/// vocabulary below 2^24) and the log-sum-exp. Only the first column has a gradient:
+/// `dx = g w (softmax(x) - onehot(target))`. The log-probabilities are never materialised,
+/// which was the largest allocation (and a gather with a zero-filled backward) of a CoT step.
+#[derive(Debug, Clone)]
+struct CrossEntropyOp {
+    targets: Vec<u32>,
+    weights: Vec<f32>,
+}
+
+/// Columns of [`CrossEntropyOp`]'s output.
+const CE_COLS: usize = 3;
+
+impl CrossEntropyOp {
+    fn check(&self, rows: usize, v: usize) -> Result<()> {
+        if self.targets.len() != rows || self.weights.len() != rows {
+            candle_core::bail!(
+                "cross_entropy: {} targets and {} weights for {rows} rows",
+                self.targets.len(),
+                self.weights.len()
+            );
+        }
+        if let Some((i, t)) = self.targets.iter().enumerate().find(|(_, &t)| t as usize >= v) {
+            candle_core::bail!("cross_entropy: target {t} of row {i} outside the vocabulary of {v}");
+        }
+        Ok(())
+    }
+}
+
+impl CustomOp1 for CrossEntropyOp {
+    fn name(&self) -> &'static str {
+        "fused-cross-entropy"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s, l, "cross_entropy logits")?;
+        let (rows, v) = l.shape().dims2()?;
+        self.check(rows, v)?;
+        let mut out = vec![0f32; rows * CE_COLS];
+        let per_task = (ELEMS_PER_TASK / v.max(1)).max(1);
+        out.par_chunks_mut(per_task * CE_COLS)
+            .enumerate()
+            .for_each(|(task, o)| {
+                let mut e = vec![0f32; v];
+                for (j, o) in o.chunks_mut(CE_COLS).enumerate() {
+                    let i = task * per_task + j;
+                    let row = &x[i * v..(i + 1) * v];
+                    let m = kernels::max(row);
+                    let lse = if m == f32::NEG_INFINITY {
+                        // Every entry -inf: NaN, as the log-softmax composition gives.
+                        f32::NAN
+                    } else {
+                        e.copy_from_slice(row);
+                        m + kernels::exp_shifted_sum(&mut e, m).ln()
+                    };
+                    let arg = row.iter().position(|&y| y == m).unwrap_or(0);
+                    let t = self.targets[i] as usize;
+                    o[0] = self.weights[i] * (lse - row[t]);
+                    o[1] = arg as f32;
+                    o[2] = lse;
+                }
+            });
+        Ok((CpuStorage::F32(out), Shape::from((rows, CE_COLS))))
+    }
+
+    fn bwd(&self, x: &Tensor, res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let (rows, v) = x.dims2()?;
+        let dx = with_f32s([x, res, g], "cross_entropy backward", |[x, res, g]| {
+            let mut dx = vec![0f32; rows * v];
+            let per_task = (ELEMS_PER_TASK / v.max(1)).max(1);
+            dx.par_chunks_mut(per_task * v)
+                .enumerate()
+                .for_each(|(task, dc)| {
+                    for (j, d) in dc.chunks_mut(v).enumerate() {
+                        let i = task * per_task + j;
+                        let c = g[i * CE_COLS] * self.weights[i];
+                        if c == 0.0 {
+                            continue; // a row that does not count: no gradient
+                        }
+                        d.copy_from_slice(&x[i * v..(i + 1) * v]);
+                        kernels::exp_shifted(d, res[i * CE_COLS + 2]);
+                        d.iter_mut().for_each(|y| *y *= c);
+                        d[self.targets[i] as usize] -= c;
+                    }
+                });
+            dx
+        })?;
+        Ok(Some(out_tensor(dx, x.dims(), x)?))
+    }
+}
+
+/// Per-row weighted cross-entropy of `logits` `(N, V)` (CPU f32) against `targets` with
+/// `weights`, as one fused node: `(N, 3)` with the weighted loss (differentiable), the arg-max
+/// and the log-sum-exp of each row (see [`cross_entropy_composed`] for the same in candle ops).
+pub fn cross_entropy(logits: &Tensor, targets: Vec<u32>, weights: Vec<f32>) -> Result<Tensor> {
+    logits
+        .contiguous()?
+        .apply_op1(CrossEntropyOp { targets, weights })
+}
+
+/// The composed reference of [`cross_entropy`]'s loss column: `w (lse - x[target])` `(N,)`.
+pub fn cross_entropy_composed(logits: &Tensor, targets: &[u32], weights: &[f32]) -> Result<Tensor> {
+    let n = targets.len();
+    let tgt = Tensor::from_slice(targets, n, logits.device())?;
+    let w = Tensor::from_slice(weights, n, logits.device())?;
+    let max = logits.max_keepdim(D::Minus1)?.detach();
+    let shifted = logits.broadcast_sub(&max)?;
+    let logp = shifted.broadcast_sub(&shifted.exp()?.sum_keepdim(D::Minus1)?.log()?)?;
+    let picked = logp.gather(&tgt.unsqueeze(1)?, 1)?.squeeze(1)?;
+    picked.neg()? * w
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -931,6 +1044,44 @@ mod tests {
             &|t| t[0].reshape((b, l, h, d))?.transpose(1, 2)?.contiguous(),
             1e-6,
         );
+        // Cross-entropy rows wider than one task (and more rows than one task holds), zero and
+        // non-unit weights, an entry whose exp underflows.
+        let (rows, v) = (9, 2500);
+        let mut x: Vec<f32> = randn(&[rows, v], 17)
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        x[3] = -1e30;
+        let targets: Vec<u32> = (0..rows as u32).map(|i| (i * 977) % v as u32).collect();
+        let weights: Vec<f32> = (0..rows).map(|i| [1.0, 0.0, 2.5][i % 3]).collect();
+        let logits = (Tensor::from_vec(x, (rows, v), &Device::Cpu).unwrap() * 3.0).unwrap();
+        compare(
+            std::slice::from_ref(&logits),
+            &|t| cross_entropy(&t[0], targets.clone(), weights.clone())?.narrow(1, 0, 1)?.squeeze(1),
+            &|t| cross_entropy_composed(&t[0], &targets, &weights),
+            1e-4,
+        );
+        // The other two columns: the arg-max and the log-sum-exp of each row.
+        let out = cross_entropy(&logits, targets.clone(), weights.clone()).unwrap();
+        let cols: Vec<Vec<f32>> = out.to_vec2().unwrap();
+        let want_arg: Vec<u32> = logits.argmax(D::Minus1).unwrap().to_vec1().unwrap();
+        let want_lse: Vec<f32> = logits
+            .exp()
+            .unwrap()
+            .sum_keepdim(D::Minus1)
+            .unwrap()
+            .log()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for (i, c) in cols.iter().enumerate() {
+            assert_eq!(c[1] as u32, want_arg[i], "row {i}: arg-max");
+            assert!((c[2] - want_lse[i]).abs() < 1e-4, "row {i}: lse {} vs {}", c[2], want_lse[i]);
+        }
+        assert!(cross_entropy(&logits, vec![v as u32; rows], weights.clone()).is_err());
         // Merge drops the extra (log-sum-exp) column of each row.
         compare(
             &[randn(&[b, h, l, d + 1], 15)],
@@ -974,6 +1125,13 @@ mod tests {
             (
                 vec![randn(&[1, n, 2 * 4], 31)],
                 Box::new(|t: &[Tensor]| rope_heads(&t[0], 2, &cos, &sin)),
+            ),
+            (
+                vec![randn(&[n, 7], 32)],
+                Box::new(|t: &[Tensor]| {
+                    cross_entropy(&t[0], vec![0, 6, 3, 3], vec![1.0, 0.5, 0.0, 2.0])?
+                        .narrow(1, 0, 1)
+                }),
             ),
         ];
         for (ci, (inputs, f)) in cases.iter().enumerate() {

@@ -3,6 +3,7 @@
 //! window attention with the window reordering and `cu_window_seqlens`, full-attention blocks,
 //! RMSNorm, SwiGLU MLP with bias, and the PatchMerger (exact-erf GELU).
 
+use crate::attention::{self, AttnSpans};
 use crate::config::VisionConfig;
 use crate::lora::{linear, LoraLinear};
 use crate::ops::{self, ForwardMode};
@@ -291,13 +292,15 @@ impl VisionModel {
         let perm_t = Tensor::from_vec(perm.clone(), seq, &dev)?;
         let mut h = x.index_select(&perm_t, 0)?;
         let (cos, sin) = self.rotary(grids, &perm, &dev)?;
+        let full = Segments::new(&layout.cu_seqlens, &h);
+        let windows = Segments::new(&layout.cu_window_seqlens, &h);
         for (i, blk) in self.blocks.iter().enumerate() {
-            let cu = if self.cfg.fullatt_block_indexes.contains(&i) {
-                &layout.cu_seqlens
+            let segs = if self.cfg.fullatt_block_indexes.contains(&i) {
+                &full
             } else {
-                &layout.cu_window_seqlens
+                &windows
             };
-            h = blk.forward(&h, &cos, &sin, cu, mode)?;
+            h = blk.forward(&h, &cos, &sin, segs, mode)?;
         }
         let merged = self.merger.forward(&h, unit, mode)?;
         // Un-reorder: merged[argsort(window_index)].
@@ -337,22 +340,37 @@ impl VisionModel {
     }
 }
 
+/// The attention segments of one kind of block (windows or whole frames): their boundaries in
+/// patches, and the same as key spans for the fused attention where it serves (CPU f32).
+struct Segments<'a> {
+    cu: &'a [usize],
+    spans: Option<AttnSpans>,
+}
+
+impl<'a> Segments<'a> {
+    fn new(cu: &'a [usize], like: &Tensor) -> Self {
+        let spans = crate::fused::enabled(like).then(|| {
+            let lengths: Vec<usize> = cu.windows(2).map(|w| w[1] - w[0]).collect();
+            AttnSpans::windows(&lengths)
+        });
+        Self { cu, spans }
+    }
+}
+
 impl VisionBlock {
     fn forward(
         &self,
         x: &Tensor,
         cos: &Tensor,
         sin: &Tensor,
-        cu: &[usize],
+        segs: &Segments,
         mode: ForwardMode,
     ) -> Result<Tensor> {
-        let a = self.attn.forward(
-            &ops::rms_norm(x, &self.norm1, EPS, mode)?,
-            cos,
-            sin,
-            cu,
-            mode,
-        )?;
+        let n = ops::rms_norm(x, &self.norm1, EPS, mode)?;
+        let a = match &segs.spans {
+            Some(spans) => self.attn.forward_fused(&n, cos, sin, spans)?,
+            None => self.attn.forward(&n, cos, sin, segs.cu, mode)?,
+        };
         let x = (x + a)?;
         let n = ops::rms_norm(&x, &self.norm2, EPS, mode)?;
         let (g, u) = (
@@ -370,6 +388,28 @@ impl VisionBlock {
 }
 
 impl VisionAttention {
+    /// The attention on CPU f32: RoPE with the head split and the window attention as the fused
+    /// ops (no score matrix per window, no per-window copies), the heads merged back in one node.
+    fn forward_fused(
+        &self,
+        x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        spans: &AttnSpans,
+    ) -> Result<Tensor> {
+        let (seq, hid) = x.dims2()?;
+        let nh = self.num_heads;
+        let hd = hid / nh;
+        let qkv = self.qkv.forward(x)?.unsqueeze(0)?; // (1, seq, 3 * hid)
+        let (cos, sin) = (cos.reshape((1, seq, hd))?, sin.reshape((1, seq, hd))?);
+        let part = |i: usize| qkv.narrow(2, i * hid, hid);
+        let q = crate::fused::rope_heads(&part(0)?, nh, &cos, &sin)?;
+        let k = crate::fused::rope_heads(&part(1)?, nh, &cos, &sin)?;
+        let v = crate::fused::split_heads(&part(2)?, nh)?;
+        let o = attention::attention_merged(&q, &k, &v, spans, 1.0 / (hd as f64).sqrt())?;
+        Ok(self.proj.forward(&o.squeeze(0)?)?)
+    }
+
     fn forward(
         &self,
         x: &Tensor,

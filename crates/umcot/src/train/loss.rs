@@ -63,7 +63,16 @@ pub fn masked_ce(logits: &Tensor, targets: &Tensor, mask: &Tensor) -> Result<Mas
     let flat = logits.reshape((b * t, v))?.to_dtype(DType::F32)?;
     let tgt = targets.reshape(b * t)?.to_dtype(DType::U32)?;
     let m = mask.reshape(b * t)?.to_dtype(flat.dtype())?;
-    let logp = log_softmax(&flat)?;
+    if qwen25vl::fused::enabled(&flat) {
+        fused_masked_ce(&flat, &tgt, &m)
+    } else {
+        composed_masked_ce(&flat, &tgt, &m)
+    }
+}
+
+/// [`masked_ce`] in candle ops on the flattened `(B*T, V)` logits (any device).
+fn composed_masked_ce(flat: &Tensor, tgt: &Tensor, m: &Tensor) -> Result<MaskedCe> {
+    let logp = log_softmax(flat)?;
     let picked = logp.gather(&tgt.unsqueeze(1)?, 1)?.squeeze(1)?;
     let weight = m.sum_all()?.to_dtype(DType::F32)?.to_scalar::<f32>()?;
     let on = m.gt(0.0)?.to_dtype(m.dtype())?;
@@ -72,14 +81,14 @@ pub fn masked_ce(logits: &Tensor, targets: &Tensor, mask: &Tensor) -> Result<Mas
         .to_dtype(DType::F32)?
         .to_scalar::<f32>()?
         .round() as usize;
-    let loss = (picked * &m)?.sum_all()?.neg()?;
+    let loss = (picked * m)?.sum_all()?.neg()?;
     let loss = if count > 0 {
         (loss / weight as f64)?
     } else {
         (loss * 0.0)?
     };
     let pred = flat.argmax(D::Minus1)?;
-    let hits = pred.eq(&tgt)?.to_dtype(m.dtype())?;
+    let hits = pred.eq(tgt)?.to_dtype(m.dtype())?;
     let correct = (hits * &on)?
         .sum_all()?
         .to_dtype(DType::F32)?
@@ -87,6 +96,34 @@ pub fn masked_ce(logits: &Tensor, targets: &Tensor, mask: &Tensor) -> Result<Mas
     Ok(MaskedCe {
         loss,
         correct: correct.round() as usize,
+        count,
+    })
+}
+
+/// [`masked_ce`] on CPU f32 through the fused cross-entropy node (no log-probability matrix,
+/// the arg-max from the same pass): the same loss, counts and accuracy.
+fn fused_masked_ce(flat: &Tensor, tgt: &Tensor, m: &Tensor) -> Result<MaskedCe> {
+    let targets = tgt.to_vec1::<u32>()?;
+    let weights = m.to_vec1::<f32>()?;
+    let weight = m.sum_all()?.to_scalar::<f32>()?;
+    let rows = qwen25vl::fused::cross_entropy(flat, targets.clone(), weights.clone())?;
+    let arg = rows.narrow(1, 1, 1)?.squeeze(1)?.to_vec1::<f32>()?;
+    let (mut count, mut correct) = (0, 0);
+    for ((&w, &t), &a) in weights.iter().zip(&targets).zip(&arg) {
+        if w > 0.0 {
+            count += 1;
+            correct += usize::from(a as u32 == t);
+        }
+    }
+    let loss = rows.narrow(1, 0, 1)?.sum_all()?;
+    let loss = if count > 0 {
+        (loss / weight as f64)?
+    } else {
+        (loss * 0.0)?
+    };
+    Ok(MaskedCe {
+        loss,
+        correct,
         count,
     })
 }
@@ -157,6 +194,31 @@ mod tests {
         let got = ce.loss.to_scalar::<f32>()? as f64;
         assert!((got - want).abs() < 1e-5, "{got} vs {want}");
         assert_eq!((ce.correct, ce.count), (1, 2));
+        Ok(())
+    }
+
+    /// The fused node and the candle composition: the same loss, gradient, count and accuracy
+    /// (weighted rows, unmasked rows, a row whose arg-max is its target).
+    #[test]
+    fn fused_masked_ce_matches_the_composition() -> Result<()> {
+        let dev = Device::Cpu;
+        let (n, v) = (6, 50);
+        let vals: Vec<f32> = (0..n * v).map(|i| ((i * 7919) % 101) as f32 / 17.0 - 3.0).collect();
+        let logits = Var::from_vec(vals, (n, v), &dev)?;
+        let arg0 = logits.as_tensor().argmax(D::Minus1)?.to_vec1::<u32>()?[0];
+        let tgt = Tensor::new(&[arg0, 3, 49, 0, 7, 7], &dev)?;
+        let m = Tensor::new(&[1f32, 0.0, 2.0, 1.0, 0.0, 4.0], &dev)?;
+        let a = fused_masked_ce(logits.as_tensor(), &tgt, &m)?;
+        let b = composed_masked_ce(logits.as_tensor(), &tgt, &m)?;
+        assert_eq!((a.count, a.correct), (b.count, b.correct));
+        assert_eq!(a.count, 4);
+        assert!(a.correct >= 1);
+        let (la, lb) = (a.loss.to_scalar::<f32>()?, b.loss.to_scalar::<f32>()?);
+        assert!((la - lb).abs() < 1e-5, "loss {la} vs {lb}");
+        let ga = a.loss.backward()?.get(logits.as_tensor()).unwrap().clone();
+        let gb = b.loss.backward()?.get(logits.as_tensor()).unwrap().clone();
+        let d = (ga - gb)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(d < 1e-6, "gradients differ by {d}");
         Ok(())
     }
 
