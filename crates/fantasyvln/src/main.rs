@@ -29,6 +29,10 @@ enum Command {
     Metrics(cmd::metrics::Args),
     /// The VAR tokenizer: check parity, encode, decode, reconstruct, train a domain tokenizer.
     Var {
+        /// Where the tokenizer runs: cpu, cuda or cuda:N (a `--features cuda` build); `var
+        /// train` runs on the CPU.
+        #[arg(long, global = true, default_value = "cpu")]
+        device: qwen25vl::device::DeviceSpec,
         #[command(subcommand)]
         cmd: cmd::var::Cmd,
     },
@@ -78,7 +82,7 @@ fn main() {
         Command::Policy { cmd } => cmd::policy::run(cmd),
         Command::Serve(args) => cmd::serve::run(args),
         Command::Metrics(args) => cmd::metrics::run(args),
-        Command::Var { cmd } => cmd::var::run(cmd),
+        Command::Var { device, cmd } => cmd::var::run(cmd, device),
         Command::Model { cmd } => cmd::model::run(cmd),
         Command::Prepare(args) => cmd::prepare::run(args),
         Command::Pretrain(args) => cmd::pretrain::run(args),

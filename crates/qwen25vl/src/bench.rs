@@ -58,6 +58,9 @@ pub struct BenchResult {
     pub generate_ms: f64,
     /// Decode speed after the prefill, tokens per second.
     pub decode_tok_per_s: f64,
+    /// Actions per second as the paper defines APS: one call (vision + prefill + decode)
+    /// yields `new_tokens` actions (5 in FantasyVLN), so `new_tokens / generate` in seconds.
+    pub aps: f64,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -128,6 +131,8 @@ pub fn run(model: &Qwen25VL, shape: &BenchShape) -> Result<BenchResult> {
     for _ in 0..shape.repeats {
         let t = Instant::now();
         let emb = model.encode_images(&pv, &grids, ForwardMode::Inference)?;
+        // A GPU queues the work: wait for it before reading the clock.
+        model.device().synchronize()?;
         vision.push(t.elapsed().as_secs_f64() * 1e3);
 
         let t = Instant::now();
@@ -159,6 +164,7 @@ pub fn run(model: &Qwen25VL, shape: &BenchShape) -> Result<BenchResult> {
             },
             &opts,
         )?;
+        model.device().synchronize()?;
         generate.push(t.elapsed().as_secs_f64() * 1e3);
 
         // Decode speed on the warm cache.
@@ -174,15 +180,18 @@ pub fn run(model: &Qwen25VL, shape: &BenchShape) -> Result<BenchResult> {
                 &mut rand_chacha::ChaCha8Rng::seed_from_u64(0),
             )?;
         }
+        model.device().synchronize()?;
         decode.push(steps as f64 / t.elapsed().as_secs_f64());
     }
     let vision_ms = median(vision);
+    let generate_ms = median(generate);
     Ok(BenchResult {
         prompt_tokens: ids.len(),
         vision_ms,
         vision_per_image_ms: vision_ms / shape.images.max(1) as f64,
         prefill_ms: median(prefill),
-        generate_ms: median(generate),
+        generate_ms,
         decode_tok_per_s: median(decode),
+        aps: shape.new_tokens as f64 / (generate_ms / 1e3),
     })
 }

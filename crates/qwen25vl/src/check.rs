@@ -23,6 +23,9 @@ pub struct Tolerances {
     pub pixels_mean: f32,
     /// Max |Δ| of `image_embeds` and `logits` (f32).
     pub model_max: f32,
+    /// In half precision (bf16/f16 weights): max |Δ| of `image_embeds` and `logits` as a
+    /// fraction of the reference tensor's largest |value|.
+    pub half_rel: f32,
 }
 
 impl Default for Tolerances {
@@ -31,6 +34,9 @@ impl Default for Tolerances {
             pixels_max: 0.031,
             pixels_mean: 1e-3,
             model_max: 1e-4,
+            // bf16 keeps 8 bits of mantissa (relative step 2^-8 = 3.9e-3); through the tiny
+            // fixture's layers the CPU's bf16 logits are off by up to ~1.5% of their range.
+            half_rel: 0.05,
         }
     }
 }
@@ -76,6 +82,8 @@ fn diff_stats(a: &Tensor, b: &Tensor) -> Result<(f32, f32)> {
     if a.dims() != b.dims() {
         bail!("shape {:?} vs expected {:?}", a.dims(), b.dims());
     }
+    let a = a.to_device(&Device::Cpu)?;
+    let b = b.to_device(&Device::Cpu)?;
     let d = (a.to_dtype(DType::F32)? - b.to_dtype(DType::F32)?)?
         .abs()?
         .flatten_all()?;
@@ -115,11 +123,59 @@ fn processor_for(dir: &Path) -> Result<ImageProcessor> {
     Ok(ImageProcessor::class_default())
 }
 
+/// Largest |value| of `t`.
+fn max_abs(t: &Tensor) -> Result<f32> {
+    Ok(t.to_dtype(DType::F32)?
+        .abs()?
+        .flatten_all()?
+        .max(0)?
+        .to_scalar::<f32>()?)
+}
+
+/// Positions (rows of `[.., T, V]` logits) whose reference arg-max is among `got`'s top `k`.
+fn topk_agreement(got: &Tensor, want: &Tensor, k: usize) -> Result<(usize, usize)> {
+    let v = want.dim(candle_core::D::Minus1)?;
+    let flat = |t: &Tensor| -> Result<Vec<Vec<f32>>> {
+        Ok(t.to_device(&Device::Cpu)?
+            .to_dtype(DType::F32)?
+            .reshape(((), v))?
+            .to_vec2::<f32>()?)
+    };
+    let (got, want) = (flat(got)?, flat(want)?);
+    let mut hits = 0;
+    for (g, w) in got.iter().zip(&want) {
+        let r = w
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))
+            .map_or(0, |(i, _)| i);
+        let above = g.iter().filter(|&&x| x > g[r]).count();
+        hits += usize::from(above < k);
+    }
+    Ok((hits, want.len()))
+}
+
 /// Runs every comparison on fixture directory `dir` on the CPU in f32.
 pub fn check_fixture(dir: &Path, tol: Tolerances) -> Result<CheckReport> {
-    let dev = Device::Cpu;
+    check_fixture_on(dir, tol, &Device::Cpu, DType::F32)
+}
+
+/// Runs every comparison with the model on `dev` in `dtype`. Preprocessing runs on the CPU
+/// (it is CPU code everywhere). In f32 the model's outputs must match at `tol.model_max` and the
+/// greedy ids exactly; in bf16/f16 they must match at `tol.half_rel` of the reference's range,
+/// the reference's arg-max must be in the top 5 at every prompt position, and the greedy ids
+/// are reported with how many agree (a near-tie may flip in half precision; the first token,
+/// from the prompt's last logits, must agree).
+pub fn check_fixture_on(
+    dir: &Path,
+    tol: Tolerances,
+    dev: &Device,
+    dtype: DType,
+) -> Result<CheckReport> {
+    let half = dtype != DType::F32;
+    let cpu = Device::Cpu;
     let exp_path = dir.join("expected.safetensors");
-    let exp: HashMap<String, Tensor> = candle_core::safetensors::load(&exp_path, &dev)
+    let exp: HashMap<String, Tensor> = candle_core::safetensors::load(&exp_path, &cpu)
         .with_context(|| format!("reading {}", exp_path.display()))?;
     let get = |k: &str| {
         exp.get(k)
@@ -142,7 +198,7 @@ pub fn check_fixture(dir: &Path, tol: Tolerances) -> Result<CheckReport> {
             exp_grids.len()
         );
     }
-    let (pv, grids) = proc.preprocess_batch(&imgs, &dev)?;
+    let (pv, grids) = proc.preprocess_batch(&imgs, &cpu)?;
     rep.lines.push(CheckLine {
         name: "image_grid_thw".into(),
         ok: grids == exp_grids,
@@ -168,11 +224,12 @@ pub fn check_fixture(dir: &Path, tol: Tolerances) -> Result<CheckReport> {
     }
 
     // (b) model on the fixture's own pixel values
-    let model = Qwen25VL::load(dir, DType::F32, &dev)?;
-    let input_ids = get("input_ids")?.to_dtype(DType::U32)?;
+    let model = Qwen25VL::load(dir, dtype, dev)?;
+    let input_ids = get("input_ids")?.to_dtype(DType::U32)?.to_device(dev)?;
     let ids: Vec<u32> = input_ids.flatten_all()?.to_vec1()?;
     let (pos, _delta) = model.position_ids(&ids, &exp_grids)?;
     let exp_pos = get("position_ids")?.to_dtype(DType::I64)?;
+    let pos = pos.to_device(&cpu)?;
     let pos_ok = pos.dims() == exp_pos.dims()
         && pos.flatten_all()?.to_vec1::<i64>()? == exp_pos.flatten_all()?.to_vec1::<i64>()?;
     rep.lines.push(CheckLine {
@@ -185,14 +242,21 @@ pub fn check_fixture(dir: &Path, tol: Tolerances) -> Result<CheckReport> {
     let pixel_values = exp
         .get("pixel_values")
         .map(Ok)
-        .unwrap_or_else(|| get("pixel_values_pil"))?;
-    let embeds = model.encode_images(pixel_values, &exp_grids, ForwardMode::Inference)?;
+        .unwrap_or_else(|| get("pixel_values_pil"))?
+        .to_dtype(dtype)?
+        .to_device(dev)?;
+    let embeds = model.encode_images(&pixel_values, &exp_grids, ForwardMode::Inference)?;
     let mut model_line = |name: &str, got: &Tensor, want: &Tensor| {
-        let line = match diff_stats(got, want) {
-            Ok((mx, mean)) => CheckLine {
+        let bound = if half {
+            max_abs(want).map(|m| tol.half_rel * m)
+        } else {
+            Ok(tol.model_max)
+        };
+        let line = match diff_stats(got, want).and_then(|d| Ok((d, bound?))) {
+            Ok(((mx, mean), bound)) => CheckLine {
                 name: name.into(),
-                ok: mx <= tol.model_max,
-                detail: format!("max|d| {mx:.3e} (<= {}) mean|d| {mean:.3e}", tol.model_max),
+                ok: mx <= bound,
+                detail: format!("max|d| {mx:.3e} (<= {bound:.3e}) mean|d| {mean:.3e}"),
             },
             Err(e) => CheckLine {
                 name: name.into(),
@@ -207,12 +271,20 @@ pub fn check_fixture(dir: &Path, tol: Tolerances) -> Result<CheckReport> {
         &ForwardInput {
             input_ids: &input_ids,
             image_embeds: Some(&embeds),
-            position_ids: &exp_pos,
+            position_ids: &exp_pos.to_device(dev)?,
             attention_mask: None,
         },
         ForwardMode::Inference,
     )?;
     model_line("logits", &logits, get("logits")?);
+    if half {
+        let (hits, n) = topk_agreement(&logits, get("logits")?, 5)?;
+        rep.lines.push(CheckLine {
+            name: "logits top-5".into(),
+            ok: hits == n,
+            detail: format!("reference arg-max in the top 5 at {hits} of {n} positions"),
+        });
+    }
 
     // (c) greedy generation
     let gen_all: Vec<i64> = get("generated_ids")?
@@ -242,10 +314,18 @@ pub fn check_fixture(dir: &Path, tol: Tolerances) -> Result<CheckReport> {
         },
         &opts,
     )?;
+    let agree = got.iter().zip(&want).take_while(|(a, b)| a == b).count();
     rep.lines.push(CheckLine {
         name: "generated_ids".into(),
-        ok: got == want,
-        detail: format!("{got:?} vs {want:?}"),
+        ok: if half {
+            agree >= 1 && got.len() == want.len()
+        } else {
+            got == want
+        },
+        detail: format!(
+            "{got:?} vs {want:?} ({agree} of {} agree from the start)",
+            want.len()
+        ),
     });
     Ok(rep)
 }

@@ -12,6 +12,7 @@
 //! - [`lora`], [`trainable`], [`peft`], [`ops`]: LoRA, the trainable parameter set, PEFT adapter
 //!   files, and the differentiable forward mode.
 //! - [`check`], [`bench`]: `fantasyvln model check` and `fantasyvln model bench`.
+//! - [`device`]: `cpu` / `cuda` / `cuda:N`, parsed and opened the same way everywhere.
 #![warn(missing_docs)]
 
 pub mod attention;
@@ -19,6 +20,7 @@ pub mod bench;
 pub mod chat;
 pub mod check;
 pub mod config;
+pub mod device;
 pub mod fused;
 pub mod generate;
 pub mod kernels;

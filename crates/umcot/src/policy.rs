@@ -199,12 +199,17 @@ pub struct PolicyAgent {
 impl PolicyAgent {
     /// Loads the checkpoint's model directory (`.../model`, or a run's checkpoint step directory).
     pub fn load(dir: &Path, opts: PolicyOptions) -> Result<PolicyAgent> {
+        Self::load_on(dir, opts, &Device::Cpu)
+    }
+
+    /// [`PolicyAgent::load`] onto `device` (a GPU with a `--features cuda` build).
+    pub fn load_on(dir: &Path, opts: PolicyOptions, device: &Device) -> Result<PolicyAgent> {
         let model_dir = if dir.join(crate::navmodel::SPEC_FILE).exists() {
             dir.to_path_buf()
         } else {
             dir.join("model")
         };
-        let nav = NavModel::load(&model_dir, &Device::Cpu)
+        let nav = NavModel::load(&model_dir, device)
             .with_context(|| format!("loading the policy from {}", dir.display()))?;
         Ok(PolicyAgent::new(nav, opts))
     }

@@ -77,6 +77,10 @@ pub struct Args {
     /// ISR averaging of the printed metrics.
     #[arg(long, value_enum, default_value_t = IsrArg::Micro)]
     isr: IsrArg,
+    /// Where the policy runs: cpu, cuda or cuda:N (a `--features cuda` build; one model copy per
+    /// `--jobs` worker, so `--jobs 1` on one GPU).
+    #[arg(long, default_value = "cpu")]
+    device: qwen25vl::device::DeviceSpec,
 }
 
 /// Agent names `eval --agent` accepts (checked before any episode runs).
@@ -97,6 +101,8 @@ struct AgentSpec {
     temperature: f64,
     /// `--seed`.
     seed: u64,
+    /// `--device`, opened once (the policy).
+    device: candle_core::Device,
 }
 
 /// Builds the agent of `spec`: the one place where `eval` constructs agents. It is called once
@@ -119,7 +125,11 @@ fn build_agent(spec: &AgentSpec) -> anyhow::Result<Box<dyn Agent>> {
                 seed: spec.seed,
                 ..Default::default()
             };
-            Ok(Box::new(umcot::policy::PolicyAgent::load(dir, opts)?))
+            Ok(Box::new(umcot::policy::PolicyAgent::load_on(
+                dir,
+                opts,
+                &spec.device,
+            )?))
         }
         other => anyhow::bail!(
             "unknown agent {other:?} (expected one of {})",
@@ -197,6 +207,8 @@ impl EnvMaker {
 
 /// Runs `fantasyvln eval`.
 pub fn run(args: Args) -> anyhow::Result<i32> {
+    // First, so that a missing GPU is the one-line error before any dataset is read.
+    let device = args.device.open()?;
     let split: Split = args.split.parse()?;
     anyhow::ensure!(
         AGENTS.contains(&args.agent.as_str()),
@@ -260,6 +272,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         mode: args.mode.clone(),
         cache_frames: !args.no_frame_cache,
         temperature: args.temperature,
+        device,
     };
     let make_agent_fn = || build_agent(&spec);
     let opts = EvalOptions {

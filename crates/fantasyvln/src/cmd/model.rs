@@ -1,9 +1,10 @@
 //! `fantasyvln model ...`: check a Qwen2.5-VL checkpoint against a fixture, and benchmark it.
 
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device};
+use candle_core::DType;
 use qwen25vl::bench::{self, BenchShape};
-use qwen25vl::check::{check_fixture, Tolerances};
+use qwen25vl::check::{check_fixture_on, Tolerances};
+use qwen25vl::device::DeviceSpec;
 use qwen25vl::{Config, Qwen25VL};
 use std::path::PathBuf;
 
@@ -17,6 +18,13 @@ pub enum Cmd {
         /// `fixtures/qwen25vl_tiny` is the one made by transformers).
         #[arg(long)]
         model_dir: PathBuf,
+        /// Where the model runs: cpu, cuda or cuda:N (a `--features cuda` build).
+        #[arg(long, default_value = "cpu")]
+        device: DeviceSpec,
+        /// Weight dtype: f32 (at the f32 tolerance) or bf16 / f16 (at the half-precision
+        /// tolerance, with top-5 agreement of the logits).
+        #[arg(long, default_value = "f32")]
+        dtype: String,
     },
     /// Time vision encode, prefill and generation on a FantasyVLN-shaped prompt.
     Bench {
@@ -47,6 +55,12 @@ pub enum Cmd {
         /// Weight dtype: f32, bf16 or f16.
         #[arg(long, default_value = "f32")]
         dtype: String,
+        /// Where the model runs: cpu, cuda or cuda:N (a `--features cuda` build).
+        #[arg(long, default_value = "cpu")]
+        device: DeviceSpec,
+        /// Also print the figures as one JSON line at the end.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -62,8 +76,14 @@ fn parse_dtype(s: &str) -> Result<DType> {
 /// Runs a `model` subcommand.
 pub fn run(cmd: Cmd) -> Result<i32> {
     match cmd {
-        Cmd::Check { model_dir } => {
-            let rep = check_fixture(&model_dir, Tolerances::default())
+        Cmd::Check {
+            model_dir,
+            device,
+            dtype,
+        } => {
+            let dtype = parse_dtype(&dtype)?;
+            let dev = device.open()?;
+            let rep = check_fixture_on(&model_dir, Tolerances::default(), &dev, dtype)
                 .with_context(|| format!("model check on {}", model_dir.display()))?;
             for l in &rep.lines {
                 println!("{l}");
@@ -86,9 +106,11 @@ pub fn run(cmd: Cmd) -> Result<i32> {
             new_tokens,
             repeats,
             dtype,
+            device,
+            json,
         } => {
             let dtype = parse_dtype(&dtype)?;
-            let dev = Device::Cpu;
+            let dev = device.open()?;
             let model = match (model_dir, config) {
                 (Some(dir), _) => Qwen25VL::load(&dir, dtype, &dev)?,
                 (None, Some(cfg)) => {
@@ -123,6 +145,29 @@ pub fn run(cmd: Cmd) -> Result<i32> {
                 r.generate_ms
             );
             println!("decode             {:.1} tokens/s", r.decode_tok_per_s);
+            println!(
+                "APS                {:.2} actions/s ({new_tokens} actions per call)",
+                r.aps
+            );
+            if json {
+                // One line a script can parse (tools/gpu/check.sh), after the table.
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "device": device.to_string(),
+                        "dtype": format!("{dtype:?}"),
+                        "prompt_tokens": r.prompt_tokens,
+                        "images": images,
+                        "image_side": image_side,
+                        "vision_ms": r.vision_ms,
+                        "prefill_ms": r.prefill_ms,
+                        "generate_ms": r.generate_ms,
+                        "decode_tok_per_s": r.decode_tok_per_s,
+                        "new_tokens": new_tokens,
+                        "aps": r.aps,
+                    })
+                );
+            }
             Ok(0)
         }
     }
@@ -131,6 +176,7 @@ pub fn run(cmd: Cmd) -> Result<i32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::Device;
     use std::path::Path;
 
     /// The upstream-made fixture at the repository root; panics naming the path when missing.
@@ -148,7 +194,9 @@ mod tests {
     fn check_passes_on_the_upstream_fixture_and_fails_on_a_corrupted_one() {
         assert_eq!(
             run(Cmd::Check {
-                model_dir: upstream_tiny()
+                model_dir: upstream_tiny(),
+                device: DeviceSpec::Cpu,
+                dtype: "f32".into(),
             })
             .unwrap(),
             0
@@ -181,11 +229,26 @@ mod tests {
         candle_core::safetensors::save(&exp, t.path().join("expected.safetensors")).unwrap();
         assert_eq!(
             run(Cmd::Check {
-                model_dir: t.path().to_path_buf()
+                model_dir: t.path().to_path_buf(),
+                device: DeviceSpec::Cpu,
+                dtype: "f32".into(),
             })
             .unwrap(),
             1
         );
+    }
+
+    /// bf16 weights on the CPU pass at the half-precision tolerance (the same check a GPU
+    /// runs with `--device cuda --dtype bf16`).
+    #[test]
+    fn check_passes_in_bf16_at_the_half_precision_tolerance() {
+        let code = run(Cmd::Check {
+            model_dir: upstream_tiny(),
+            device: DeviceSpec::Cpu,
+            dtype: "bf16".into(),
+        })
+        .unwrap();
+        assert_eq!(code, 0);
     }
 
     #[test]
@@ -193,7 +256,9 @@ mod tests {
         let e = format!(
             "{:#}",
             run(Cmd::Check {
-                model_dir: Path::new("/nonexistent/fixture").into()
+                model_dir: Path::new("/nonexistent/fixture").into(),
+                device: DeviceSpec::Cpu,
+                dtype: "f32".into(),
             })
             .unwrap_err()
         );
@@ -208,6 +273,8 @@ mod tests {
             new_tokens: 1,
             repeats: 1,
             dtype: dtype.into(),
+            device: DeviceSpec::Cpu,
+            json: true,
         };
         let e = run(bench(false, "f32")).unwrap_err().to_string();
         assert!(e.contains("--random-init"), "{e}");

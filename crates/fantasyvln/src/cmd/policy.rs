@@ -38,6 +38,9 @@ pub struct BenchArgs {
     /// Print one JSON object instead of the table.
     #[arg(long)]
     json: bool,
+    /// Where the policy runs: cpu, cuda or cuda:N (a `--features cuda` build).
+    #[arg(long, default_value = "cpu")]
+    device: qwen25vl::device::DeviceSpec,
 }
 
 fn noise_frame(rng: &mut rand_chacha::ChaCha8Rng, size: u32) -> RgbImage {
@@ -68,7 +71,8 @@ pub fn run(cmd: Cmd) -> anyhow::Result<i32> {
         .iter()
         .map(|m| Mode::from_name(m).context("--modes"))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let mut agent = PolicyAgent::load(&a.checkpoint, PolicyOptions::default())?;
+    let device = a.device.open()?;
+    let mut agent = PolicyAgent::load_on(&a.checkpoint, PolicyOptions::default(), &device)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let max_h = a.history.iter().copied().max().unwrap_or(0);
     let history: Vec<RgbImage> = (0..max_h).map(|_| noise_frame(&mut rng, a.size)).collect();

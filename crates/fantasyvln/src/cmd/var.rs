@@ -252,16 +252,22 @@ pub struct BenchArgs {
     json: bool,
 }
 
-/// Runs a `var` subcommand.
-pub fn run(cmd: Cmd) -> Result<i32> {
-    let dev = Device::Cpu;
+/// Runs a `var` subcommand on `device` (`var train` on the CPU only).
+pub fn run(cmd: Cmd, device: qwen25vl::device::DeviceSpec) -> Result<i32> {
+    let dev = device.open()?;
     match cmd {
         Cmd::Check(a) => check(a, &dev),
         Cmd::Encode(a) => encode(a, &dev),
         Cmd::Decode(a) => decode(a, &dev),
         Cmd::Recon(a) => recon(a, &dev),
         Cmd::Table(a) => table(a, &dev),
-        Cmd::Train(a) => train(a),
+        Cmd::Train(a) => {
+            anyhow::ensure!(
+                !device.is_cuda(),
+                "var train runs on the CPU only (got --device {device})"
+            );
+            train(a)
+        }
         Cmd::Bench(a) => bench(a, &dev),
     }
 }
