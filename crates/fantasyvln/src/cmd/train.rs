@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use umcot::train::bench::{BenchModel, TrainBenchOptions};
-use umcot::train::{train, RunOptions, TrainConfig};
+use umcot::train::{train_with, RunOptions, TrainConfig};
 
 /// Arguments of `fantasyvln train`: a config to train, or a subcommand.
 #[derive(clap::Args)]
@@ -71,6 +71,13 @@ struct BenchArgs {
     /// Seed of the weights and token ids.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Where the step runs: cpu, cuda or cuda:N (a `--features cuda` build).
+    #[arg(long, default_value = "cpu")]
+    device: qwen25vl::device::DeviceSpec,
+    /// Dtype of the frozen weights and activations: f32 or bf16 (trainable factors, loss and
+    /// optimizer stay f32).
+    #[arg(long, default_value = "f32")]
+    dtype: String,
     /// Print one JSON object.
     #[arg(long)]
     json: bool,
@@ -87,7 +94,10 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
 fn run_training(args: RunArgs) -> anyhow::Result<i32> {
     let path = args.config.context("--config is required")?;
     let cfg = TrainConfig::from_file(&path)?;
-    let report = train(
+    // One rank of a data-parallel job when a launcher set WORLD_SIZE (torchrun --no-python,
+    // SLURM); alone otherwise.
+    let dist = umcot::train::dist::DistEnv::from_env()?;
+    let report = train_with(
         &cfg,
         RunOptions {
             resume: args.resume,
@@ -95,8 +105,11 @@ fn run_training(args: RunArgs) -> anyhow::Result<i32> {
             stop_after: None,
             allow_config_change: args.allow_config_change,
         },
+        &dist,
     )?;
-    if args.json {
+    if !dist.is_main() {
+        // Rank 0 reports for the job.
+    } else if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!(
@@ -133,6 +146,12 @@ fn bench(a: BenchArgs) -> anyhow::Result<i32> {
         lora_r: 32,
         lora_alpha: 64.0,
         seed: a.seed,
+        device: a.device.open()?,
+        dtype: match a.dtype.as_str() {
+            "f32" => candle_core::DType::F32,
+            "bf16" => candle_core::DType::BF16,
+            other => bail!("--dtype {other:?} is not one of f32, bf16"),
+        },
     };
     let r = match a.threads {
         Some(0) => bail!("--threads must be positive"),

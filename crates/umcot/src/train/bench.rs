@@ -49,6 +49,11 @@ pub struct TrainBenchOptions {
     pub lora_alpha: f64,
     /// Seed of the weights and the token ids.
     pub seed: u64,
+    /// Where the step runs.
+    pub device: Device,
+    /// Dtype of the frozen weights and activations (the trainable LoRA factors and token rows
+    /// stay f32 master weights, the loss and the optimizer are f32).
+    pub dtype: candle_core::DType,
 }
 
 /// Measured figures.
@@ -92,7 +97,7 @@ fn config(model: &BenchModel) -> Result<Config> {
     }
 }
 
-/// Runs the benchmark on the CPU (threads: rayon's pool).
+/// Runs the benchmark on `opts.device` (on the CPU, threads: rayon's pool).
 pub fn run(opts: &TrainBenchOptions) -> Result<TrainBenchResult> {
     ensure!(opts.seq >= 2, "--seq must be at least 2, got {}", opts.seq);
     ensure!(opts.batch > 0, "--batch must be positive");
@@ -103,13 +108,13 @@ pub fn run(opts: &TrainBenchOptions) -> Result<TrainBenchResult> {
         opts.seq,
         opts.answer
     );
-    let dev = Device::Cpu;
+    let dev = opts.device.clone();
     let cfg = config(&opts.model)?;
     let init = match opts.model {
         BenchModel::Tiny => RandomInit::FanIn,
         BenchModel::ConfigDir(_) => RandomInit::Std(0.02),
     };
-    let mut model = Qwen25VL::random_init(&cfg, opts.seed, init, candle_core::DType::F32, &dev)?;
+    let mut model = Qwen25VL::random_init(&cfg, opts.seed, init, opts.dtype, &dev)?;
     // The FantasyVLN rows appended after the base vocabulary, trainable.
     let base_rows = model.embed_tokens().dim(0)?;
     let rows = base_rows + fantasy_token_list().len();
@@ -184,6 +189,8 @@ pub fn run(opts: &TrainBenchOptions) -> Result<TrainBenchResult> {
         let mut grads = Grads::new();
         opt.accumulate(&mut grads, &ce.loss.backward()?)?;
         opt.clipped_step(&grads, 1e-4, 1.0, 1)?;
+        // The step's work is queued on a GPU: wait for it before reading the clock.
+        dev.synchronize()?;
         if step == 0 {
             first_loss = loss;
         }
@@ -228,6 +235,8 @@ mod tests {
             lora_r: 8,
             lora_alpha: 16.0,
             seed: 3,
+            device: Device::Cpu,
+            dtype: candle_core::DType::F32,
         })?;
         assert!(r.step_ms > 0.0 && r.tokens_per_s.is_finite());
         assert!(r.trainable_params > 0);
@@ -249,6 +258,8 @@ mod tests {
                 lora_r: 8,
                 lora_alpha: 16.0,
                 seed: 3,
+                device: Device::Cpu,
+                dtype: candle_core::DType::F32,
             }
         })
         .is_err());

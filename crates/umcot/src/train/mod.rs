@@ -5,6 +5,7 @@ pub mod algorithm;
 pub mod bench;
 pub mod bounds;
 pub mod checkpoint;
+pub mod dist;
 pub mod guard;
 pub mod loss;
 pub mod optim;
@@ -17,4 +18,6 @@ pub use algorithm::{
 };
 pub use optim::{AdamW, AdamWConfig, CosineSchedule, Grads};
 pub use plots::write_plots;
-pub use trainer::{train, DataConfig, RunOptions, TrainConfig, TrainReport, TrainSettings};
+pub use trainer::{
+    train, train_with, DataConfig, RunOptions, TrainConfig, TrainReport, TrainSettings,
+};

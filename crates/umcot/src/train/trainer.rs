@@ -105,24 +105,10 @@ pub struct TrainSettings {
     pub max_nonfinite_steps: usize,
 }
 
-/// The device a `train.device` value names.
+/// The device a `train.device` value names (the one parser of `--device`:
+/// [`qwen25vl::device::DeviceSpec`]).
 pub(crate) fn device(name: &str) -> Result<Device> {
-    match name {
-        "cpu" => Ok(Device::Cpu),
-        _ => {
-            let ordinal = match name.strip_prefix("cuda") {
-                Some("") => 0,
-                Some(n) => n
-                    .strip_prefix(':')
-                    .and_then(|n| n.parse().ok())
-                    .with_context(|| format!("train.device {name:?}: expected cuda:N"))?,
-                None => bail!("train.device {name:?} is not one of cpu, cuda, cuda:N"),
-            };
-            Device::new_cuda(ordinal).with_context(|| {
-                format!("train.device {name:?} (needs a build with `--features cuda` and a GPU)")
-            })
-        }
-    }
+    qwen25vl::device::open_named("train.device", name)
 }
 
 impl Default for TrainSettings {
@@ -287,11 +273,23 @@ pub struct RunOptions {
     pub allow_config_change: bool,
 }
 
-/// Runs (or resumes) a training run.
+/// Runs (or resumes) a training run in this process alone.
 pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
-    let (resume, progress) = (run.resume, run.progress);
+    train_with(cfg, run, &super::dist::DistEnv::single())
+}
+
+/// Runs (or resumes) one rank of a data-parallel run ([`super::dist`]): this rank's block of
+/// each iteration's samples, gradients averaged over the ranks; rank 0 alone locks the run
+/// directory and writes checkpoints, metrics and plots. At world size 1 this is [`train`].
+pub fn train_with(
+    cfg: &TrainConfig,
+    run: RunOptions,
+    dist: &super::dist::DistEnv,
+) -> Result<TrainReport> {
+    let (resume, progress) = (run.resume, run.progress && dist.is_main());
     cfg.validate()?;
-    let device = device(&cfg.train.device)?;
+    let device = dist.device(&cfg.train.device)?;
+    let collective = dist.connect(&device)?;
     let modes = cfg.modes()?;
     let s = &cfg.train;
     let store = SampleStore::open(&cfg.data.samples)?;
@@ -314,7 +312,10 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
 
     let ckpts = CheckpointDir::new(s.out.join("checkpoints"));
     let metrics_path = s.out.join("metrics.jsonl");
-    let _lock = super::rundir::lock(&s.out, "train")?;
+    let main = dist.is_main();
+    let _lock = main
+        .then(|| super::rundir::lock(&s.out, "train"))
+        .transpose()?;
     let latest = if resume {
         super::rundir::newest_intact(&ckpts, &device)?
     } else {
@@ -323,7 +324,7 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
     let (mut nav, mut state, opt_state) = match latest {
         Some(c) => (c.nav, c.state, Some(c.optimizer)),
         None => {
-            if !resume && ckpts.latest()?.is_some() {
+            if main && !resume && ckpts.latest()?.is_some() {
                 bail!("{} already holds checkpoints: pass --resume to continue, or choose another train.out", s.out.display());
             }
             (
@@ -345,9 +346,23 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
         );
     }
     let resumed = opt_state.is_some().then_some(&state);
-    super::rundir::admit(&s.out, cfg, &store, resumed, run.allow_config_change)?;
+    if main {
+        super::rundir::admit(&s.out, cfg, &store, resumed, run.allow_config_change)?;
+    }
     let mut opt = optimizer(nav.trainable(), s.lr, s.weight_decay, opt_state)?;
-    truncate_metrics(&metrics_path, state.step)?;
+    opt.set_collective(collective);
+    if let Some(c) = opt.collective_mut() {
+        super::dist::ensure_same(
+            c,
+            &[state.step, state.cursor],
+            "the run's step and cursor",
+            &device,
+        )?;
+    }
+    opt.broadcast_params_from_rank0()?;
+    if main {
+        truncate_metrics(&metrics_path, state.step)?;
+    }
 
     // Frame embeddings once (frozen tower) or, with trainable vision adapters, the frames'
     // patches (encoded in every step's graph); then every sample rendered in every mode.
@@ -356,7 +371,9 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
 
     let action_ids = Tensor::new(&nav.action_ids(), &device)?;
     let sched = CosineSchedule::with_ratio(s.steps, s.warmup_ratio);
+    // This rank's samples per iteration; the iteration takes `world_size` times as many.
     let per_iter = s.batch_size * s.grad_accum;
+    let (rank_offset, global_per_iter) = (dist.rank * per_iter, dist.world_size * per_iter);
     let bar = progress_bar(
         progress,
         s.steps,
@@ -364,11 +381,15 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
         "{prefix} [{bar:30}] {pos}/{len} {msg} ETA {eta}",
     );
     bar.set_position(state.step as u64);
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&metrics_path)
-        .with_context(|| format!("opening {}", metrics_path.display()))?;
+    let mut metrics = main
+        .then(|| {
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&metrics_path)
+                .with_context(|| format!("opening {}", metrics_path.display()))
+        })
+        .transpose()?;
     let order = EpochOrder {
         n: usable.len(),
         seed: s.seed,
@@ -380,7 +401,9 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
     let mut guard = super::guard::NonFiniteGuard::new(s.max_nonfinite_steps);
     while state.step < stop_at {
         let t0 = Instant::now();
-        let picks: Vec<usize> = (0..per_iter).map(|k| order.at(state.cursor + k)).collect();
+        let picks: Vec<usize> = (0..per_iter)
+            .map(|k| order.at(state.cursor + rank_offset + k))
+            .collect();
         // Iterations 1, 1 + k, 1 + 2k, ... carry the CoT branches (all of them with k = 1).
         let with_cot = state.step.is_multiple_of(s.cot_every);
         let mut micro = Vec::with_capacity(s.grad_accum);
@@ -401,30 +424,36 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
             lr,
             max_grad_norm: s.max_grad_norm,
         };
-        let stats = train_iteration(
+        let mut stats = train_iteration(
             &mut Branches { nav: &mut nav },
             &mut opt,
             &micro,
             &action_ids,
             settings,
         )?;
+        if let Some(c) = opt.collective_mut() {
+            super::dist::mean_stats(c, &mut stats, &device)?;
+        }
         guard.check(state.step + 1, stats.loss, &stats.grad_norms)?;
         state.step += 1;
-        state.cursor += per_iter;
+        state.cursor += global_per_iter;
         state.initial_loss.get_or_insert(stats.loss);
         state.last_loss = Some(stats.loss);
         let rec = record(
             &stats,
             state.step,
             lr,
-            per_iter as f64 / t0.elapsed().as_secs_f64(),
+            global_per_iter as f64 / t0.elapsed().as_secs_f64(),
         );
-        writeln!(metrics, "{}", serde_json::to_string(&rec)?)?;
+        if let Some(metrics) = metrics.as_mut() {
+            writeln!(metrics, "{}", serde_json::to_string(&rec)?)?;
+        }
         bar.set_message(format!("loss {:.3}", stats.loss));
         bar.inc(1);
-        if (s.checkpoint_every > 0 && state.step.is_multiple_of(s.checkpoint_every))
-            || state.step == s.steps
-        {
+        if let Some(metrics) = metrics.as_mut().filter(|_| {
+            (s.checkpoint_every > 0 && state.step.is_multiple_of(s.checkpoint_every))
+                || state.step == s.steps
+        }) {
             metrics.sync_all()?;
             save_checkpoint(&ckpts, &mut nav, &opt, &state, s.keep_checkpoints)?;
             // A chart that fails to draw must not stop a run: say so and go on.
