@@ -30,7 +30,7 @@ TEXT_KEYS = ["vocab_size", "hidden_size", "intermediate_size", "num_hidden_layer
 ID_KEYS = ["image_token_id", "video_token_id", "vision_start_token_id", "vision_end_token_id"]
 
 
-def build(config_path, vocab, attn):
+def build(config_path, vocab, attn, dtype=torch.float32):
     raw = json.load(open(config_path))
     if vocab is not None:
         # Only the sizes matter for speed: the placeholders move to the vocabulary's end.
@@ -42,7 +42,7 @@ def build(config_path, vocab, attn):
     tc = {k: raw[k] for k in TEXT_KEYS}
     ids = {k: raw[k] for k in ID_KEYS}
     cfg = Qwen2_5_VLConfig(text_config=tc, vision_config=vc, tie_word_embeddings=raw["tie_word_embeddings"], **ids)
-    model = Qwen2_5_VLForConditionalGeneration._from_config(cfg, attn_implementation=attn, dtype=torch.float32)
+    model = Qwen2_5_VLForConditionalGeneration._from_config(cfg, attn_implementation=attn, dtype=dtype)
     base = raw["vocab_size"]
     model.resize_token_embeddings(base + NEW_ROWS)
     new = list(range(base, base + NEW_ROWS))
@@ -64,10 +64,17 @@ def main():
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--attn", default="sdpa", help="sdpa (transformers' default) or eager")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda[:N] (the GPU anchor of tools/gpu/check.sh)")
+    ap.add_argument("--dtype", default="f32", choices=["f32", "bf16"],
+                    help="weights and activations (PEFT keeps the adapters in f32)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    model, base, ids = build(args.config, args.vocab, args.attn)
+    dev = torch.device(args.device)
+    dtype = {"f32": torch.float32, "bf16": torch.bfloat16}[args.dtype]
+    with dev:  # parameters made on the device (a 7B model in f32 on the host is slow)
+        model, base, ids = build(args.config, args.vocab, args.attn, dtype)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=1e-4, weight_decay=0.1)
@@ -77,17 +84,19 @@ def main():
     x = torch.randint(0, rows, (b, l), generator=gen)
     for k in ("image_token_id", "video_token_id"):
         x[x == ids[k]] = 0
+    x = x.to(dev)
     targets = x[:, l - a:]
     times, losses = [], []
     for step in range(2 + args.steps):
         t0 = time.perf_counter()
         logits = model(input_ids=x, logits_to_keep=a + 1, use_cache=False).logits[:, :-1]
-        loss = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1))
+        loss = torch.nn.functional.cross_entropy(logits.float().reshape(-1, logits.shape[-1]), targets.reshape(-1))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
         losses.append(loss.item())
+        sync()
         if step >= 2:
             times.append((time.perf_counter() - t0) * 1e3)
     ms = statistics.median(times)
@@ -96,6 +105,8 @@ def main():
         "threads": torch.get_num_threads(), "step_ms": ms, "step_ms_min": min(times), "step_ms_max": max(times),
         "tokens_per_s": b * l / (ms / 1e3), "samples_per_s": b / (ms / 1e3),
         "trainable_params": sum(p.numel() for p in params), "first_loss": losses[0], "last_loss": losses[-1],
+        "device": args.device, "dtype": args.dtype,
+        "peak_mem_mib": torch.cuda.max_memory_allocated(dev) / 2**20 if dev.type == "cuda" else None,
     }))
 
 

@@ -71,7 +71,9 @@ impl DeviceSpec {
                     );
                 }
                 Device::new_cuda(n).map_err(|e| {
-                    let why = e.to_string().replace('\n', " ");
+                    // candle appends a backtrace on the following lines: the first says why.
+                    let text = e.to_string();
+                    let why = text.lines().next().unwrap_or_default();
                     anyhow::anyhow!(
                         "device {self}: no usable CUDA GPU (is the NVIDIA driver's libcuda.so.1 \
                          there and GPU {n} visible?): {}",
