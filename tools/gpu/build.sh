@@ -98,14 +98,16 @@ fi
 
 cd "$root"
 nvcc --version | tail -2 >&2
+# No debug info in this build (the workspace's release profile keeps line tables for profiling);
+# the same profile for --check and the binary, so each reuses the other's compiled kernels.
+export CARGO_PROFILE_RELEASE_DEBUG=0
 if [ "$mode" = "--check" ]; then
     cargo check --release -p fantasyvln --features "$features" --all-targets
     exit 0
 fi
 [ "$mode" = "build" ] || { echo "error: unknown argument $mode (expected --env or --check)" >&2; exit 2; }
 
-# No debug info in this binary (the workspace's release profile keeps line tables for profiling).
-CARGO_PROFILE_RELEASE_DEBUG=0 cargo build --release -p fantasyvln --features "$features"
+cargo build --release -p fantasyvln --features "$features"
 target=${CARGO_TARGET_DIR:-$root/target}
 mkdir -p "$out"
 cp "$target/release/fantasyvln" "$out/fantasyvln"

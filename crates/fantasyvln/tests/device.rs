@@ -137,3 +137,43 @@ fn a_malformed_device_is_refused_with_its_value() {
         assert!(err.contains("cuda:N"), "{err}");
     }
 }
+
+/// The 7B config `tools/gpu/check.sh` benchmarks parses, and its parameter counts are the
+/// README memory plan's: 8.29 B in all, 80.7 M LoRA r32 parameters on the 7 linears of each
+/// language-model layer, 29.5 M in the 4112 new rows of `embed_tokens` and `lm_head`.
+#[test]
+fn the_7b_config_has_the_memory_plans_counts() {
+    let path =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/gpu/qwen25vl_7b/config.json");
+    let c = qwen25vl::Config::from_path(&path).unwrap();
+    let (t, v) = (&c.text, &c.vision);
+    let (h, i, kv) = (
+        t.hidden_size,
+        t.intermediate_size,
+        t.num_key_value_heads * t.head_dim(),
+    );
+    let attn = h * h + h + 2 * (h * kv + kv) + h * h;
+    let layer = attn + 3 * h * i + 2 * h;
+    let lm = 2 * t.vocab_size * h + t.num_hidden_layers * layer + h;
+    let (vh, vi) = (v.hidden_size, v.intermediate_size);
+    let block = 3 * vh * vh + 3 * vh + vh * vh + vh + 3 * vh * vi + 2 * vi + vh + 2 * vh;
+    let merged = vh * v.merge_unit();
+    let vision = v.patch_dim() * vh
+        + v.depth * block
+        + vh
+        + merged * merged
+        + merged
+        + merged * v.out_hidden_size
+        + v.out_hidden_size;
+    let total = lm + vision;
+    assert!((8.28e9..8.30e9).contains(&(total as f64)), "{total}");
+    let r = 32;
+    let lora: usize = [(h, h), (h, kv), (h, kv), (h, h), (h, i), (h, i), (i, h)]
+        .iter()
+        .map(|(a, b)| r * (a + b))
+        .sum::<usize>()
+        * t.num_hidden_layers;
+    assert!((80.6e6..80.8e6).contains(&(lora as f64)), "{lora}");
+    let rows = 2 * 4112 * h;
+    assert!((29.4e6..29.6e6).contains(&(rows as f64)), "{rows}");
+}

@@ -96,7 +96,7 @@ struct CommonArgs {
     /// Images per VAR encoder batch.
     #[arg(long, default_value_t = 16)]
     var_batch: usize,
-    /// Device for VAR encoding: cpu or cuda (needs a build with `--features cuda`).
+    /// Device for VAR encoding: cpu, cuda or cuda:N (needs a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     device: String,
     /// Side of the stored images in pixels (0 keeps the source size).
@@ -182,14 +182,9 @@ pub fn run(args: Args) -> Result<i32> {
     }
 }
 
+/// `--device` of the VAR encoding, through the shared parser (`cpu`, `cuda`, `cuda:N`).
 fn device(name: &str) -> Result<Device> {
-    match name {
-        "cpu" => Ok(Device::Cpu),
-        "cuda" => {
-            Device::new_cuda(0).context("--device cuda (is this a build with --features cuda?)")
-        }
-        _ => bail!("unknown --device {name:?} (expected cpu or cuda)"),
-    }
+    qwen25vl::device::open_named("--device", name)
 }
 
 fn annotator(c: &CommonArgs) -> Result<Option<Box<dyn Annotator>>> {
