@@ -128,7 +128,7 @@ fn a_malformed_device_is_refused_with_its_value() {
             "cuda:x",
         ],
         vec!["train", "bench", "--preset", "tiny", "--device", "gpu"],
-        vec!["var", "--device", "cuda:x", "table"],
+        vec!["var", "check", "--device", "cuda:x"],
     ] {
         let (code, err) = outcome(&args);
         assert_eq!(code, Some(2), "{}: {err}", args.join(" "));
