@@ -133,8 +133,14 @@ pub(crate) struct LoopPlan<'a> {
     pub(crate) steps: usize,
     /// Samples the seeded order draws from.
     pub(crate) samples: usize,
-    /// Samples per iteration.
+    /// Samples per iteration of this rank (the iteration takes `world_size` times as many).
     pub(crate) per_iter: usize,
+    /// This process's rank in a data-parallel job (0 alone): it takes the `rank`-th block of
+    /// `per_iter` samples of each iteration, and only rank 0 writes metrics and checkpoints.
+    pub(crate) rank: usize,
+    /// Processes in the job (1 alone); the data cursor advances by `world_size * per_iter`, so
+    /// it counts the job's samples and a run resumes at any world size.
+    pub(crate) world_size: usize,
     /// Seed of the order.
     pub(crate) seed: u64,
     /// Iterations between checkpoints (0: only at the end of the schedule).
@@ -145,19 +151,25 @@ pub(crate) struct LoopPlan<'a> {
     pub(crate) max_nonfinite_steps: usize,
     /// Where checkpoints go.
     pub(crate) ckpts: &'a CheckpointDir,
-    /// The metrics file (appended to).
+    /// The metrics file (appended to by rank 0).
     pub(crate) metrics: &'a Path,
-    /// Progress and `stop_after`.
+    /// Progress (shown by rank 0 only) and `stop_after`.
     pub(crate) run: RunOptions,
 }
 
 /// The one run loop of training and pretraining: from `state` up to the schedule's end (or
-/// `stop_after` iterations of this process), each iteration takes the next `per_iter` samples
-/// of the seeded order and calls `iterate(nav, opt, picks, done)` (`done`: iterations before
-/// it); the loop stops at a non-finite iteration past the allowance (before anything of it is
-/// written), appends the iteration's metrics line, advances the state, and writes a checkpoint
-/// every `checkpoint_every` iterations and at the end of the schedule, calling
-/// `after_checkpoint` after each.
+/// `stop_after` iterations of this process), each iteration takes this rank's block of the next
+/// `world_size * per_iter` samples of the seeded order and calls `iterate(nav, opt, picks,
+/// done)` (`done`: iterations before it); the loop stops at a non-finite iteration past the
+/// allowance (before anything of it is written), appends the iteration's metrics line, advances
+/// the state, and writes a checkpoint every `checkpoint_every` iterations and at the end of the
+/// schedule, calling `after_checkpoint` after each.
+///
+/// In a data-parallel job (`world_size > 1`) every rank runs this loop in step: `iterate`
+/// averages the gradients (the optimizer's collective) and must return the job's loss and
+/// figures, the same on every rank, so the non-finite guard stops all ranks at the same
+/// iteration; rank 0 alone appends metrics, writes checkpoints and calls `after_checkpoint`.
+/// At world size 1 this is the single-process loop exactly.
 pub(crate) fn run_loop<R: MetricsLine>(
     plan: &LoopPlan<'_>,
     nav: &mut NavModel,
@@ -166,18 +178,31 @@ pub(crate) fn run_loop<R: MetricsLine>(
     mut iterate: impl FnMut(&mut NavModel, &mut AdamW, &[usize], usize) -> Result<Iteration<R>>,
     mut after_checkpoint: impl FnMut(),
 ) -> Result<()> {
+    anyhow::ensure!(
+        plan.world_size >= 1 && plan.rank < plan.world_size,
+        "rank {} of a job of {} processes",
+        plan.rank,
+        plan.world_size
+    );
+    let main = plan.rank == 0;
     let bar = progress_bar(
-        plan.run.progress,
+        plan.run.progress && main,
         plan.steps,
         plan.label,
         "{prefix} [{bar:30}] {pos}/{len} {msg} ETA {eta}",
     );
     bar.set_position(state.step as u64);
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(plan.metrics)
-        .with_context(|| format!("opening {}", plan.metrics.display()))?;
+    let mut metrics = main
+        .then(|| {
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(plan.metrics)
+                .with_context(|| format!("opening {}", plan.metrics.display()))
+        })
+        .transpose()?;
+    let (rank_offset, global_per_iter) =
+        (plan.rank * plan.per_iter, plan.world_size * plan.per_iter);
     let order = EpochOrder {
         n: plan.samples,
         seed: plan.seed,
@@ -191,16 +216,20 @@ pub(crate) fn run_loop<R: MetricsLine>(
     while state.step < stop_at {
         let t0 = Instant::now();
         let picks: Vec<usize> = (0..plan.per_iter)
-            .map(|k| order.at(state.cursor + k))
+            .map(|k| order.at(state.cursor + rank_offset + k))
             .collect();
         let mut it = iterate(nav, opt, &picks, state.step)?;
         guard.check(state.step + 1, it.loss, &it.grad_norms)?;
         state.step += 1;
-        state.cursor += plan.per_iter;
+        state.cursor += global_per_iter;
         state.initial_loss.get_or_insert(it.loss);
         state.last_loss = Some(it.loss);
         it.record
-            .set_samples_per_s(plan.per_iter as f64 / t0.elapsed().as_secs_f64());
+            .set_samples_per_s(global_per_iter as f64 / t0.elapsed().as_secs_f64());
+        let Some(metrics) = metrics.as_mut() else {
+            // Another rank than 0: nothing to write.
+            continue;
+        };
         writeln!(metrics, "{}", serde_json::to_string(&it.record)?)?;
         bar.set_message(it.message);
         bar.inc(1);

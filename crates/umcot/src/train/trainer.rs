@@ -8,6 +8,10 @@
 //! `checkpoint_every` steps; `resume` continues from the newest so that the losses after resuming
 //! equal those of an uninterrupted run. One JSON line of metrics per step goes to `metrics.jsonl`;
 //! its curves are drawn to `plots/*.png` at every checkpoint.
+//!
+//! [`train_with`] runs one rank of a data-parallel job ([`super::dist`]) through the same loop:
+//! each rank its own block of every iteration's samples, gradients averaged over the ranks,
+//! the job's figures averaged for the metrics line, rank 0 alone writing.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -19,7 +23,8 @@ use serde::{Deserialize, Serialize};
 use super::algorithm::{train_iteration, BranchModel, IterationStats, StepSettings};
 use super::batching::{mode_batch, render_all, Rendered};
 use super::checkpoint::{optimizer, CheckpointDir};
-use super::config::{device, TrainConfig};
+use super::config::TrainConfig;
+use super::dist::DistEnv;
 use super::frames::frame_store;
 use super::optim::AdamW;
 use super::optim::CosineSchedule;
@@ -86,11 +91,23 @@ impl BranchModel for Branches<'_> {
     }
 }
 
-/// Runs (or resumes) a training run.
+/// Runs (or resumes) a training run in this process alone.
 pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
-    let (resume, progress) = (run.resume, run.progress);
+    train_with(cfg, run, &DistEnv::single())
+}
+
+/// Runs (or resumes) one rank of a data-parallel run ([`super::dist`]): this rank's block of
+/// each iteration's samples, gradients averaged over the ranks before every step, parameters
+/// broadcast from rank 0 at the start; rank 0 alone locks the run directory, admits the run
+/// (`run.json`) and writes checkpoints, metrics and plots. Every rank must see rank 0's
+/// checkpoints to resume (a shared `train.out`); a rank that starts from another step or
+/// cursor than rank 0 is an error. At world size 1 this is [`train`].
+pub fn train_with(cfg: &TrainConfig, run: RunOptions, dist: &DistEnv) -> Result<TrainReport> {
+    let main = dist.is_main();
+    let (resume, progress) = (run.resume, run.progress && main);
     cfg.validate()?;
-    let device = device(&cfg.train.device)?;
+    let device = dist.device(&cfg.train.device)?;
+    let collective = dist.connect(&device)?;
     let modes = cfg.modes()?;
     let s = &cfg.train;
     let store = SampleStore::open(&cfg.data.samples)?;
@@ -113,7 +130,9 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
 
     let ckpts = CheckpointDir::new(s.out.join("checkpoints"));
     let metrics_path = s.out.join("metrics.jsonl");
-    let _lock = super::rundir::lock(&s.out, "train")?;
+    let _lock = main
+        .then(|| super::rundir::lock(&s.out, "train"))
+        .transpose()?;
     let latest = if resume {
         super::rundir::newest_intact(&ckpts, &device)?
     } else {
@@ -122,7 +141,7 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
     let (mut nav, mut state, opt_state) = match latest {
         Some(c) => (c.nav, c.state, Some(c.optimizer)),
         None => {
-            if !resume && ckpts.latest()?.is_some() {
+            if main && !resume && ckpts.latest()?.is_some() {
                 bail!("{} already holds checkpoints: pass --resume to continue, or choose another train.out", s.out.display());
             }
             (
@@ -144,9 +163,23 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
         );
     }
     let resumed = opt_state.is_some().then_some(&state);
-    super::rundir::admit(&s.out, cfg, &store, resumed, run.allow_config_change)?;
+    if main {
+        super::rundir::admit(&s.out, cfg, &store, resumed, run.allow_config_change)?;
+    }
     let mut opt = optimizer(nav.trainable(), s.lr, s.weight_decay, opt_state)?;
-    truncate_metrics(&metrics_path, state.step)?;
+    opt.set_collective(collective);
+    if let Some(c) = opt.collective_mut() {
+        super::dist::ensure_same(
+            c,
+            &[state.step, state.cursor],
+            "the run's step and cursor",
+            &device,
+        )?;
+    }
+    opt.broadcast_params_from_rank0()?;
+    if main {
+        truncate_metrics(&metrics_path, state.step)?;
+    }
 
     // Frame embeddings once (frozen tower) or, with trainable vision adapters, the frames'
     // patches (encoded in every step's graph); then every sample rendered in every mode.
@@ -160,13 +193,15 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
         steps: s.steps,
         samples: usable.len(),
         per_iter: s.batch_size * s.grad_accum,
+        rank: dist.rank,
+        world_size: dist.world_size,
         seed: s.seed,
         checkpoint_every: s.checkpoint_every,
         keep_checkpoints: s.keep_checkpoints,
         max_nonfinite_steps: s.max_nonfinite_steps,
         ckpts: &ckpts,
         metrics: &metrics_path,
-        run,
+        run: RunOptions { progress, ..run },
     };
     let iterate = |nav: &mut NavModel,
                    opt: &mut AdamW,
@@ -200,7 +235,11 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
             lr,
             max_grad_norm: s.max_grad_norm,
         };
-        let stats = train_iteration(&mut Branches { nav }, opt, &micro, &action_ids, settings)?;
+        let mut stats = train_iteration(&mut Branches { nav }, opt, &micro, &action_ids, settings)?;
+        // The job's figures (every rank the same), so the guard stops all ranks together.
+        if let Some(c) = opt.collective_mut() {
+            super::dist::mean_stats(c, &mut stats, &device)?;
+        }
         Ok(Iteration {
             loss: stats.loss,
             grad_norms: stats.grad_norms.clone(),
@@ -215,6 +254,10 @@ pub fn train(cfg: &TrainConfig, run: RunOptions) -> Result<TrainReport> {
         }
     };
     run_loop(&plan, &mut nav, &mut opt, &mut state, iterate, plots)?;
+    // The other ranks wait for rank 0's last checkpoint before reporting it.
+    if let Some(c) = opt.collective_mut() {
+        super::dist::barrier(c, &device)?;
+    }
     let last = ckpts.latest()?;
     Ok(TrainReport {
         steps: state.step,
