@@ -344,3 +344,32 @@ fn every_long_job_refuses_an_output_in_use_naming_the_holder() {
         assert!(e.contains("in use") && e.contains(&pid), "{args:?}: {e}");
     }
 }
+
+/// `pretrain` runs in one process: under a launcher's `WORLD_SIZE=2` it stops before anything
+/// runs, with one line naming the variable (only `train` is data-parallel).
+#[test]
+fn pretrain_refuses_a_data_parallel_launch() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out_dir = tmp.path().join("run");
+    let out = common::bin()
+        .args([
+            "pretrain",
+            "--out",
+            out_dir.to_str().unwrap(),
+            "--steps",
+            "1",
+        ])
+        .env("WORLD_SIZE", "2")
+        .env("RANK", "0")
+        .env("MASTER_ADDR", "127.0.0.1")
+        .env("MASTER_PORT", "29500")
+        .output()
+        .expect("running fantasyvln");
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("WORLD_SIZE=2") && err.contains("one process"),
+        "{err}"
+    );
+    assert!(!out_dir.exists(), "nothing is written: {err}");
+}

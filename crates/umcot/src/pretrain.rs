@@ -560,7 +560,7 @@ pub fn pretrain(
         steps: cfg.steps,
         samples: set.items.len(),
         per_iter: cfg.batch_size,
-        // One process: pretraining is not data-parallel.
+        // One process: pretraining is not data-parallel (the CLI refuses WORLD_SIZE > 1).
         rank: 0,
         world_size: 1,
         seed: cfg.seed,

@@ -54,6 +54,9 @@ pub struct Args {
 
 /// Runs `fantasyvln pretrain`.
 pub fn run(args: Args) -> anyhow::Result<i32> {
+    // Pretraining is one process: a launcher's WORLD_SIZE > 1 is refused before anything runs
+    // (several copies would contend for the one run directory).
+    umcot::train::dist::DistEnv::from_env()?.ensure_single("fantasyvln pretrain")?;
     let base = PretrainConfig::default();
     let cfg = Config {
         method: PretrainConfig {

@@ -23,7 +23,8 @@
 //! ([`super::AdamW::set_collective`]), so world size `W` with `grad_accum = A` takes the same
 //! steps as one process with `grad_accum = W * A`; the iteration's figures are averaged over
 //! the ranks ([`mean_stats`]); only rank 0 writes checkpoints, metrics and plots; the data
-//! cursor counts global samples, so a run resumes at any world size.
+//! cursor counts global samples, so a run resumes at any world size. Perception pretraining
+//! (`crate::pretrain`) runs in one process only.
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
@@ -148,6 +149,19 @@ impl DistEnv {
             None => port("MASTER_PORT + 1", master + 1)?,
         };
         Ok(env)
+    }
+
+    /// Fails unless this is a job of one process, naming `job` and the launcher's
+    /// `WORLD_SIZE`: for the commands that do not run data-parallel (perception pretraining).
+    pub fn ensure_single(&self, job: &str) -> Result<()> {
+        ensure!(
+            self.world_size == 1,
+            "{job} runs in one process, but WORLD_SIZE={} (RANK={}) asks for a data-parallel \
+             job: launch it once, without WORLD_SIZE (only `fantasyvln train` runs data-parallel)",
+            self.world_size,
+            self.rank
+        );
+        Ok(())
     }
 
     /// True for rank 0, the one that writes checkpoints, metrics and plots.
@@ -751,6 +765,12 @@ mod tests {
         bad(
             &[("WORLD_SIZE", "1"), ("FANTASYVLN_DIST_BACKEND", "mpi")],
             "mpi",
+        );
+        DistEnv::single().ensure_single("pretrain")?;
+        let msg = format!("{:#}", e.ensure_single("pretrain").unwrap_err());
+        assert!(
+            msg.contains("pretrain") && msg.contains("WORLD_SIZE=4"),
+            "{msg}"
         );
         Ok(())
     }
