@@ -560,6 +560,9 @@ pub fn pretrain(
         steps: cfg.steps,
         samples: set.items.len(),
         per_iter: cfg.batch_size,
+        // One process: pretraining is not data-parallel (the CLI refuses WORLD_SIZE > 1).
+        rank: 0,
+        world_size: 1,
         seed: cfg.seed,
         checkpoint_every: cfg.checkpoint_every,
         keep_checkpoints: 2,

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, ensure, Context, Result};
+use anyhow::{ensure, Context, Result};
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
@@ -89,24 +89,10 @@ pub struct TrainSettings {
     pub stop_weight: f64,
 }
 
-/// The device a `train.device` value names.
+/// The device a `train.device` value names (the one parser of `--device`:
+/// [`qwen25vl::device::DeviceSpec`]).
 pub(crate) fn device(name: &str) -> Result<Device> {
-    match name {
-        "cpu" => Ok(Device::Cpu),
-        _ => {
-            let ordinal = match name.strip_prefix("cuda") {
-                Some("") => 0,
-                Some(n) => n
-                    .strip_prefix(':')
-                    .and_then(|n| n.parse().ok())
-                    .with_context(|| format!("train.device {name:?}: expected cuda:N"))?,
-                None => bail!("train.device {name:?} is not one of cpu, cuda, cuda:N"),
-            };
-            Device::new_cuda(ordinal).with_context(|| {
-                format!("train.device {name:?} (needs a build with `--features cuda` and a GPU)")
-            })
-        }
-    }
+    qwen25vl::device::open_named("train.device", name)
 }
 
 impl Default for TrainSettings {
