@@ -579,6 +579,32 @@ impl CrossEntropyOp {
     }
 }
 
+/// One row's `[w (lse - x[t]), arg-max, lse]`; the row is overwritten (with `exp(x - max)`).
+fn ce_row(row: &mut [f32], target: u32, weight: f32) -> [f32; CE_COLS] {
+    let m = kernels::max(row);
+    let arg = row.iter().position(|&y| y == m).unwrap_or(0);
+    let picked = row[target as usize];
+    let lse = if m == f32::NEG_INFINITY {
+        // Every entry -inf: NaN, as the log-softmax composition gives.
+        f32::NAN
+    } else {
+        m + kernels::exp_shifted_sum(row, m).ln()
+    };
+    [weight * (lse - picked), arg as f32, lse]
+}
+
+/// One row's gradient in place: `row` holds the logits on entry and `c (softmax - onehot)` on
+/// return (`c`: the row's weight times its output gradient; 0 gives a zero row).
+fn ce_row_grad(row: &mut [f32], lse: f32, target: u32, c: f32) {
+    if c == 0.0 {
+        row.fill(0.0);
+        return;
+    }
+    kernels::exp_shifted(row, lse);
+    row.iter_mut().for_each(|y| *y *= c);
+    row[target as usize] -= c;
+}
+
 impl CustomOp1 for CrossEntropyOp {
     fn name(&self) -> &'static str {
         "fused-cross-entropy"
@@ -596,20 +622,8 @@ impl CustomOp1 for CrossEntropyOp {
                 let mut e = vec![0f32; v];
                 for (j, o) in o.chunks_mut(CE_COLS).enumerate() {
                     let i = task * per_task + j;
-                    let row = &x[i * v..(i + 1) * v];
-                    let m = kernels::max(row);
-                    let lse = if m == f32::NEG_INFINITY {
-                        // Every entry -inf: NaN, as the log-softmax composition gives.
-                        f32::NAN
-                    } else {
-                        e.copy_from_slice(row);
-                        m + kernels::exp_shifted_sum(&mut e, m).ln()
-                    };
-                    let arg = row.iter().position(|&y| y == m).unwrap_or(0);
-                    let t = self.targets[i] as usize;
-                    o[0] = self.weights[i] * (lse - row[t]);
-                    o[1] = arg as f32;
-                    o[2] = lse;
+                    e.copy_from_slice(&x[i * v..(i + 1) * v]);
+                    o.copy_from_slice(&ce_row(&mut e, self.targets[i], self.weights[i]));
                 }
             });
         Ok((CpuStorage::F32(out), Shape::from((rows, CE_COLS))))
@@ -626,19 +640,132 @@ impl CustomOp1 for CrossEntropyOp {
                     for (j, d) in dc.chunks_mut(v).enumerate() {
                         let i = task * per_task + j;
                         let c = g[i * CE_COLS] * self.weights[i];
-                        if c == 0.0 {
-                            continue; // a row that does not count: no gradient
+                        if c != 0.0 {
+                            d.copy_from_slice(&x[i * v..(i + 1) * v]);
+                            ce_row_grad(d, res[i * CE_COLS + 2], self.targets[i], c);
                         }
-                        d.copy_from_slice(&x[i * v..(i + 1) * v]);
-                        kernels::exp_shifted(d, res[i * CE_COLS + 2]);
-                        d.iter_mut().for_each(|y| *y *= c);
-                        d[self.targets[i] as usize] -= c;
                     }
                 });
             dx
         })?;
         Ok(Some(out_tensor(dx, x.dims(), x)?))
     }
+}
+
+/// [`CrossEntropyOp`] of the logits `x wᵀ` without materialising them: the rows of `x`
+/// `(N, H)` go through in blocks whose logits `(rows, V)` live only inside the block's task, in
+/// the forward and again in the backward, which returns `dx = dL wᵀ'` and `dw = dLᵀ x` (`dL`
+/// the logits' gradient, block by block). The output is [`CrossEntropyOp`]'s `(N, 3)`.
+#[derive(Debug, Clone)]
+struct LinearCrossEntropyOp(CrossEntropyOp);
+
+/// Rows of `x` per task of [`LinearCrossEntropyOp`] (its logits block is `rows x V`).
+const LCE_ROWS: usize = 32;
+
+impl CustomOp2 for LinearCrossEntropyOp {
+    fn name(&self) -> &'static str {
+        "fused-linear-cross-entropy"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "linear_cross_entropy x")?;
+        let w = f32_slice(s2, l2, "linear_cross_entropy weight")?;
+        let ((n, h), (v, wh)) = (l1.shape().dims2()?, l2.shape().dims2()?);
+        if wh != h {
+            candle_core::bail!("linear_cross_entropy: x {:?} against weight {:?}", l1.dims(), l2.dims());
+        }
+        self.0.check(n, v)?;
+        let mut out = vec![0f32; n * CE_COLS];
+        out.par_chunks_mut(LCE_ROWS * CE_COLS)
+            .enumerate()
+            .for_each(|(task, o)| {
+                let (r0, rows) = (task * LCE_ROWS, o.len() / CE_COLS);
+                let mut lg = vec![0f32; rows * v];
+                let xs = &x[r0 * h..(r0 + rows) * h];
+                matmul((rows, v, h), &mut lg, v, false, xs, (h, 1), w, (1, h), 1.0, false);
+                for (j, (row, o)) in lg.chunks_mut(v).zip(o.chunks_mut(CE_COLS)).enumerate() {
+                    let i = r0 + j;
+                    o.copy_from_slice(&ce_row(row, self.0.targets[i], self.0.weights[i]));
+                }
+            });
+        Ok((CpuStorage::F32(out), Shape::from((n, CE_COLS))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let ((n, h), (v, _)) = (x.dims2()?, w.dims2()?);
+        let (targets, weights) = (&self.0.targets, &self.0.weights);
+        let (dx, dw) = with_f32s([x, w, res, g], "linear_cross_entropy backward", |[x, w, res, g]| {
+            let mut dx = vec![0f32; n * h];
+            // Each task adds its block's dL^T x into its own dw; the partial sums are added
+            // at the end (a handful: one per rayon split, not one per block).
+            let dw = dx
+                .par_chunks_mut(LCE_ROWS * h)
+                .enumerate()
+                .fold(
+                    || vec![0f32; v * h],
+                    |mut dw, (task, dxs)| {
+                        let (r0, rows) = (task * LCE_ROWS, dxs.len() / h);
+                        let cs: Vec<f32> = (r0..r0 + rows)
+                            .map(|i| g[i * CE_COLS] * weights[i])
+                            .collect();
+                        if cs.iter().all(|&c| c == 0.0) {
+                            return dw; // no row of the block counts: no gradient
+                        }
+                        let xs = &x[r0 * h..(r0 + rows) * h];
+                        let mut dl = vec![0f32; rows * v];
+                        matmul((rows, v, h), &mut dl, v, false, xs, (h, 1), w, (1, h), 1.0, false);
+                        for (j, row) in dl.chunks_mut(v).enumerate() {
+                            let i = r0 + j;
+                            ce_row_grad(row, res[i * CE_COLS + 2], targets[i], cs[j]);
+                        }
+                        // dx_block = dL w; dw += dL^T x_block.
+                        matmul((rows, h, v), dxs, h, false, &dl, (v, 1), w, (h, 1), 1.0, false);
+                        matmul((v, h, rows), &mut dw, h, true, &dl, (1, v), xs, (h, 1), 1.0, false);
+                        dw
+                    },
+                )
+                .reduce(
+                    || vec![0f32; v * h],
+                    |mut a, b| {
+                        a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
+                        a
+                    },
+                );
+            (dx, dw)
+        })?;
+        Ok((
+            Some(out_tensor(dx, x.dims(), x)?),
+            Some(out_tensor(dw, w.dims(), w)?),
+        ))
+    }
+}
+
+/// Per-row weighted cross-entropy of the logits `x wᵀ` (`x` `(N, H)`, `w` `(V, H)`, CPU f32)
+/// without materialising them, as one fused node with gradients for `x` and `w`: the same
+/// `(N, 3)` as [`cross_entropy`] of `x.matmul(wᵀ)`. Scratch per thread: a `V x H` partial weight
+/// gradient and a `32 x V` logits block.
+pub fn linear_cross_entropy(
+    x: &Tensor,
+    w: &Tensor,
+    targets: Vec<u32>,
+    weights: Vec<f32>,
+) -> Result<Tensor> {
+    x.contiguous()?.apply_op2(
+        &w.contiguous()?,
+        LinearCrossEntropyOp(CrossEntropyOp { targets, weights }),
+    )
 }
 
 /// Per-row weighted cross-entropy of `logits` `(N, V)` (CPU f32) against `targets` with
@@ -1082,6 +1209,33 @@ mod tests {
             assert!((c[2] - want_lse[i]).abs() < 1e-4, "row {i}: lse {} vs {}", c[2], want_lse[i]);
         }
         assert!(cross_entropy(&logits, vec![v as u32; rows], weights.clone()).is_err());
+        // The same through the head's weight without the logits: more rows than one block
+        // (and a partial last block), a block whose rows all have weight 0.
+        let (rows, v, hid) = (75, 301, 12);
+        let targets: Vec<u32> = (0..rows as u32).map(|i| (i * 131) % v as u32).collect();
+        let weights: Vec<f32> = (0..rows)
+            .map(|i| if (32..64).contains(&i) { 0.0 } else { [1.0, 0.5, 3.0][i % 3] })
+            .collect();
+        compare(
+            &[randn(&[rows, hid], 18), randn(&[v, hid], 19)],
+            &|t| {
+                linear_cross_entropy(&t[0], &t[1], targets.clone(), weights.clone())?
+                    .narrow(1, 0, 1)?
+                    .squeeze(1)
+            },
+            &|t| cross_entropy_composed(&t[0].matmul(&t[1].t()?)?, &targets, &weights),
+            1e-4,
+        );
+        let x = randn(&[rows, hid], 18);
+        let w = randn(&[v, hid], 19);
+        let via_head = linear_cross_entropy(&x, &w, targets.clone(), weights.clone()).unwrap();
+        let logits = x.matmul(&w.t().unwrap()).unwrap();
+        let via_logits = cross_entropy(&logits, targets.clone(), weights.clone()).unwrap();
+        assert!(
+            max_diff(&via_head, &via_logits) < 1e-4,
+            "linear vs materialised cross-entropy"
+        );
+        assert!(linear_cross_entropy(&x, &w.narrow(1, 0, 5).unwrap(), targets, weights).is_err());
         // Merge drops the extra (log-sum-exp) column of each row.
         compare(
             &[randn(&[b, h, l, d + 1], 15)],
@@ -1125,6 +1279,13 @@ mod tests {
             (
                 vec![randn(&[1, n, 2 * 4], 31)],
                 Box::new(|t: &[Tensor]| rope_heads(&t[0], 2, &cos, &sin)),
+            ),
+            (
+                vec![randn(&[n, 3], 33), randn(&[6, 3], 34)],
+                Box::new(|t: &[Tensor]| {
+                    linear_cross_entropy(&t[0], &t[1], vec![5, 0, 2, 2], vec![1.0, 2.0, 0.0, 0.5])?
+                        .narrow(1, 0, 1)
+                }),
             ),
             (
                 vec![randn(&[n, 7], 32)],

@@ -27,7 +27,7 @@ use crate::navmodel::{build_batch, ModelSpec, NavModel, SeqInput};
 use crate::train::checkpoint::optimizer;
 use crate::train::checkpoint::{write_atomic, CheckpointDir};
 use crate::train::config::device;
-use crate::train::loss::masked_ce;
+use crate::train::loss::{masked_ce, Logits};
 use crate::train::optim::AdamW;
 use crate::train::optim::{CosineSchedule, Grads};
 use crate::train::runloop::{
@@ -403,7 +403,7 @@ fn score_batch(
         }
     }
     let ce = masked_ce(
-        &logits.unsqueeze(0)?,
+        &Logits::Full(logits.unsqueeze(0)?),
         &Tensor::from_vec(targets, (1, n), device)?,
         &Tensor::ones((1, n), candle_core::DType::F32, device)?,
     )?;

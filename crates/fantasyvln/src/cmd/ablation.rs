@@ -84,8 +84,8 @@ pub struct Args {
     #[arg(long, default_value = "arena")]
     preset: String,
     /// Training iterations of a four-mode variant: the budget every variant gets (see
-    /// `--budget`).
-    #[arg(long, default_value_t = 1000, value_parser = super::flags::steps)]
+    /// `--budget`); the quickstart's 2000 by default.
+    #[arg(long, default_value_t = 2000, value_parser = super::flags::steps)]
     steps: usize,
     /// How variants with fewer modes spend the budget: equal-passes (more iterations, the same
     /// sample-passes as a four-mode run) or equal-iterations.

@@ -92,8 +92,9 @@ pub struct Args {
     /// pieces of furniture), studio (3 rooms, large targets) or default.
     #[arg(long, default_value = "arena")]
     preset: String,
-    /// Training iterations.
-    #[arg(long, default_value_t = 1000)]
+    /// Training iterations (2000: chosen on a validation dataset, where 1000 left the stop
+    /// decision unlearnt; docs/EXPERIMENTS.md).
+    #[arg(long, default_value_t = 2000, value_parser = super::flags::steps)]
     steps: usize,
     #[arg(long, help = VQVAE_HELP)]
     vqvae: Option<PathBuf>,

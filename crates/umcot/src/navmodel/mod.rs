@@ -27,6 +27,7 @@ use qwen25vl::vocab::ExtendedVocab;
 use qwen25vl::{ForwardInput, ForwardMode, Grid, Qwen25VL};
 
 use crate::prompt::IMAGE_PLACEHOLDER;
+use crate::train::loss::Logits;
 pub use crate::tiny_tokenizer::{tiny_tokenizer, TINY_VOCAB};
 use crate::vocab::{extend_tokenizer, FantasyTokens};
 
@@ -372,6 +373,21 @@ impl NavModel {
     /// Hidden states of a right-padded batch, gathered at `rows` (flat `b * L + t` indices), then
     /// projected to logits `[rows.len(), vocab]`. `grad` selects the differentiable forward.
     pub fn gathered_logits(&mut self, batch: &SeqBatch, grad: bool) -> Result<Tensor> {
+        let picked = self.gathered_hidden(batch, grad)?;
+        self.model.logits(&picked)
+    }
+
+    /// [`NavModel::gathered_logits`] as the training loss takes them: the gathered rows as one
+    /// sequence, kept as hidden rows and the head ([`Logits::Head`], so that the cross-entropy
+    /// need not materialise `rows x vocab`) where the head allows.
+    pub fn gathered_head(&mut self, batch: &SeqBatch, grad: bool) -> Result<Logits> {
+        let picked = self.gathered_hidden(batch, grad)?;
+        Logits::of_head(self.model.lm_head(), picked)
+    }
+
+    /// The hidden states of the batch's gathered rows `[rows, hidden]` (see
+    /// [`NavModel::gathered_logits`]).
+    fn gathered_hidden(&mut self, batch: &SeqBatch, grad: bool) -> Result<Tensor> {
         self.sync_vocab()?;
         let mode = if grad {
             ForwardMode::Differentiable
@@ -399,8 +415,7 @@ impl NavModel {
         };
         let (b, l, h) = hidden.dims3()?;
         let flat = hidden.reshape((b * l, h))?;
-        let picked = flat.index_select(&batch.rows, 0)?;
-        self.model.logits(&picked)
+        Ok(flat.index_select(&batch.rows, 0)?)
     }
 }
 

@@ -18,7 +18,7 @@
 use anyhow::{Context, Result};
 use candle_core::Tensor;
 
-use super::loss::{action_log_probs, masked_ce, soft_ce};
+use super::loss::{action_log_probs, masked_ce, soft_ce, Logits};
 use super::optim::{AdamW, Grads};
 use crate::Mode;
 
@@ -53,8 +53,9 @@ pub struct BranchTargets {
 pub trait BranchModel {
     /// The model-specific inputs of one mode's batch (token ids, images, ...).
     type Input;
-    /// Logits `[B, T, V]`; `grad` selects the differentiable path (else no graph is needed).
-    fn logits(&mut self, mode: Mode, input: &Self::Input, grad: bool) -> Result<Tensor>;
+    /// Logits `[B, T, V]` (or the hidden rows and head they come from); `grad` selects the
+    /// differentiable path (else no graph is needed).
+    fn logits(&mut self, mode: Mode, input: &Self::Input, grad: bool) -> Result<Logits>;
 }
 
 /// One mode's batch: inputs plus targets.
@@ -143,7 +144,7 @@ struct ActionHits {
     stop_hits: usize,
 }
 
-fn action_accuracy(logits: &Tensor, t: &BranchTargets, action_ids: &Tensor) -> Result<ActionHits> {
+fn action_accuracy(logits: &Logits, t: &BranchTargets, action_ids: &Tensor) -> Result<ActionHits> {
     if t.action_positions.is_empty() {
         return Ok(ActionHits::default());
     }
@@ -378,7 +379,7 @@ mod tests {
 
     impl BranchModel for Toy {
         type Input = Tensor; // [B, T] token ids
-        fn logits(&mut self, mode: Mode, input: &Tensor, _grad: bool) -> Result<Tensor> {
+        fn logits(&mut self, mode: Mode, input: &Tensor, _grad: bool) -> Result<Logits> {
             let (b, t) = input.dims2()?;
             let m = Tensor::new(&[mode as u32], input.device())?;
             let bias = self.mode_bias.as_tensor().index_select(&m, 0)?; // [1, V]
@@ -387,7 +388,7 @@ mod tests {
                 .as_tensor()
                 .index_select(&input.flatten_all()?, 0)?; // [B*T, V]
             let v = e.dim(1)?;
-            Ok(e.broadcast_add(&bias)?.reshape((b, t, v))?)
+            Ok(Logits::Full(e.broadcast_add(&bias)?.reshape((b, t, v))?))
         }
     }
 

@@ -16,7 +16,7 @@ use qwen25vl::{Config, ForwardInput, ForwardMode, Qwen25VL};
 use rand::{Rng, SeedableRng};
 
 use super::checkpoint::optimizer;
-use super::loss::masked_ce;
+use super::loss::{masked_ce, Logits};
 use super::optim::Grads;
 
 /// Which architecture to time.
@@ -176,8 +176,8 @@ pub fn run(opts: &TrainBenchOptions) -> Result<TrainBenchResult> {
     let targets: Vec<u32> = (0..b)
         .flat_map(|s| ids[s * l + l - a..(s + 1) * l].to_vec())
         .collect();
-    let targets = Tensor::from_vec(targets, (b, a), &dev)?;
-    let mask = Tensor::ones((b, a), candle_core::DType::F32, &dev)?;
+    let targets = Tensor::from_vec(targets, (1, b * a), &dev)?;
+    let mask = Tensor::ones((1, b * a), candle_core::DType::F32, &dev)?;
 
     let mut times = Vec::with_capacity(opts.steps);
     let (mut first_loss, mut last_loss) = (f64::NAN, f64::NAN);
@@ -191,8 +191,10 @@ pub fn run(opts: &TrainBenchOptions) -> Result<TrainBenchResult> {
             attention_mask: None,
         };
         let hidden = model.forward_hidden(&inp, ForwardMode::Differentiable)?;
+        // The trainer's form: the loss rows as one sequence of hidden states and the head.
         let h = hidden.narrow(1, l - a - 1, a)?;
-        let logits = model.logits(&h)?;
+        let h = h.reshape((b * a, h.dim(2)?))?;
+        let logits = Logits::of_head(model.lm_head(), h)?;
         let ce = masked_ce(&logits, &targets, &mask)?;
         let loss = ce.loss.to_scalar::<f32>()? as f64;
         let mut grads = Grads::new();

@@ -21,6 +21,7 @@ use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 use super::algorithm::{train_iteration, BranchModel, IterationStats, StepSettings};
+use super::loss::Logits;
 use super::batching::{mode_batch, render_all, Rendered};
 use super::checkpoint::{optimizer, CheckpointDir};
 use super::config::TrainConfig;
@@ -86,8 +87,8 @@ struct Branches<'a> {
 
 impl BranchModel for Branches<'_> {
     type Input = SeqBatch;
-    fn logits(&mut self, _mode: Mode, input: &SeqBatch, grad: bool) -> Result<Tensor> {
-        Ok(self.nav.gathered_logits(input, grad)?.unsqueeze(0)?)
+    fn logits(&mut self, _mode: Mode, input: &SeqBatch, grad: bool) -> Result<Logits> {
+        self.nav.gathered_head(input, grad)
     }
 }
 
