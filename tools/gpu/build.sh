@@ -85,6 +85,9 @@ export CUDARC_CUDA_VERSION=13000
 # to a fresh target folder (or after `cargo clean -p candle-kernels`).
 export NVCC_APPEND_FLAGS="${NVCC_APPEND_FLAGS:+$NVCC_APPEND_FLAGS }--compress-mode=size"
 export LIBRARY_PATH="$link${LIBRARY_PATH:+:$LIBRARY_PATH}"
+# candle-kernels' build (cudaforge) compiles its .cu files on half of the cores by default, one
+# nvcc at a time on a 2-core machine: the cold kernel build is most of this script's time.
+export CUDAFORGE_THREADS="${CUDAFORGE_THREADS:-$(nproc)}"
 runtime_path="$link:$cuda_root/lib:$nccl_lib"
 
 if [ "$mode" = "--env" ]; then
