@@ -319,7 +319,11 @@ fn tile_probs(
                 ..r.end.max(keys.start).min(keys.end) - keys.start
         };
         let [r0, r1] = spans.ranges(b, t).map(clip);
-        let (mut a, mut c) = if r1.start < r0.start { (r1, r0) } else { (r0, r1) };
+        let (mut a, mut c) = if r1.start < r0.start {
+            (r1, r0)
+        } else {
+            (r0, r1)
+        };
         if a.is_empty() {
             a = std::mem::replace(&mut c, 0..0);
         } else if !c.is_empty() && c.start <= a.end {

@@ -572,8 +572,15 @@ impl CrossEntropyOp {
                 self.weights.len()
             );
         }
-        if let Some((i, t)) = self.targets.iter().enumerate().find(|(_, &t)| t as usize >= v) {
-            candle_core::bail!("cross_entropy: target {t} of row {i} outside the vocabulary of {v}");
+        if let Some((i, t)) = self
+            .targets
+            .iter()
+            .enumerate()
+            .find(|(_, &t)| t as usize >= v)
+        {
+            candle_core::bail!(
+                "cross_entropy: target {t} of row {i} outside the vocabulary of {v}"
+            );
         }
         Ok(())
     }
@@ -678,7 +685,11 @@ impl CustomOp2 for LinearCrossEntropyOp {
         let w = f32_slice(s2, l2, "linear_cross_entropy weight")?;
         let ((n, h), (v, wh)) = (l1.shape().dims2()?, l2.shape().dims2()?);
         if wh != h {
-            candle_core::bail!("linear_cross_entropy: x {:?} against weight {:?}", l1.dims(), l2.dims());
+            candle_core::bail!(
+                "linear_cross_entropy: x {:?} against weight {:?}",
+                l1.dims(),
+                l2.dims()
+            );
         }
         self.0.check(n, v)?;
         let mut out = vec![0f32; n * CE_COLS];
@@ -688,7 +699,18 @@ impl CustomOp2 for LinearCrossEntropyOp {
                 let (r0, rows) = (task * LCE_ROWS, o.len() / CE_COLS);
                 let mut lg = vec![0f32; rows * v];
                 let xs = &x[r0 * h..(r0 + rows) * h];
-                matmul((rows, v, h), &mut lg, v, false, xs, (h, 1), w, (1, h), 1.0, false);
+                matmul(
+                    (rows, v, h),
+                    &mut lg,
+                    v,
+                    false,
+                    xs,
+                    (h, 1),
+                    w,
+                    (1, h),
+                    1.0,
+                    false,
+                );
                 for (j, (row, o)) in lg.chunks_mut(v).zip(o.chunks_mut(CE_COLS)).enumerate() {
                     let i = r0 + j;
                     o.copy_from_slice(&ce_row(row, self.0.targets[i], self.0.weights[i]));
@@ -706,45 +728,82 @@ impl CustomOp2 for LinearCrossEntropyOp {
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let ((n, h), (v, _)) = (x.dims2()?, w.dims2()?);
         let (targets, weights) = (&self.0.targets, &self.0.weights);
-        let (dx, dw) = with_f32s([x, w, res, g], "linear_cross_entropy backward", |[x, w, res, g]| {
-            let mut dx = vec![0f32; n * h];
-            // Each task adds its block's dL^T x into its own dw; the partial sums are added
-            // at the end (a handful: one per rayon split, not one per block).
-            let dw = dx
-                .par_chunks_mut(LCE_ROWS * h)
-                .enumerate()
-                .fold(
-                    || vec![0f32; v * h],
-                    |mut dw, (task, dxs)| {
-                        let (r0, rows) = (task * LCE_ROWS, dxs.len() / h);
-                        let cs: Vec<f32> = (r0..r0 + rows)
-                            .map(|i| g[i * CE_COLS] * weights[i])
-                            .collect();
-                        if cs.iter().all(|&c| c == 0.0) {
-                            return dw; // no row of the block counts: no gradient
-                        }
-                        let xs = &x[r0 * h..(r0 + rows) * h];
-                        let mut dl = vec![0f32; rows * v];
-                        matmul((rows, v, h), &mut dl, v, false, xs, (h, 1), w, (1, h), 1.0, false);
-                        for (j, row) in dl.chunks_mut(v).enumerate() {
-                            let i = r0 + j;
-                            ce_row_grad(row, res[i * CE_COLS + 2], targets[i], cs[j]);
-                        }
-                        // dx_block = dL w; dw += dL^T x_block.
-                        matmul((rows, h, v), dxs, h, false, &dl, (v, 1), w, (h, 1), 1.0, false);
-                        matmul((v, h, rows), &mut dw, h, true, &dl, (1, v), xs, (h, 1), 1.0, false);
-                        dw
-                    },
-                )
-                .reduce(
-                    || vec![0f32; v * h],
-                    |mut a, b| {
-                        a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
-                        a
-                    },
-                );
-            (dx, dw)
-        })?;
+        let (dx, dw) = with_f32s(
+            [x, w, res, g],
+            "linear_cross_entropy backward",
+            |[x, w, res, g]| {
+                let mut dx = vec![0f32; n * h];
+                // Each task adds its block's dL^T x into its own dw; the partial sums are added
+                // at the end (a handful: one per rayon split, not one per block).
+                let dw = dx
+                    .par_chunks_mut(LCE_ROWS * h)
+                    .enumerate()
+                    .fold(
+                        || vec![0f32; v * h],
+                        |mut dw, (task, dxs)| {
+                            let (r0, rows) = (task * LCE_ROWS, dxs.len() / h);
+                            let cs: Vec<f32> = (r0..r0 + rows)
+                                .map(|i| g[i * CE_COLS] * weights[i])
+                                .collect();
+                            if cs.iter().all(|&c| c == 0.0) {
+                                return dw; // no row of the block counts: no gradient
+                            }
+                            let xs = &x[r0 * h..(r0 + rows) * h];
+                            let mut dl = vec![0f32; rows * v];
+                            matmul(
+                                (rows, v, h),
+                                &mut dl,
+                                v,
+                                false,
+                                xs,
+                                (h, 1),
+                                w,
+                                (1, h),
+                                1.0,
+                                false,
+                            );
+                            for (j, row) in dl.chunks_mut(v).enumerate() {
+                                let i = r0 + j;
+                                ce_row_grad(row, res[i * CE_COLS + 2], targets[i], cs[j]);
+                            }
+                            // dx_block = dL w; dw += dL^T x_block.
+                            matmul(
+                                (rows, h, v),
+                                dxs,
+                                h,
+                                false,
+                                &dl,
+                                (v, 1),
+                                w,
+                                (h, 1),
+                                1.0,
+                                false,
+                            );
+                            matmul(
+                                (v, h, rows),
+                                &mut dw,
+                                h,
+                                true,
+                                &dl,
+                                (1, v),
+                                xs,
+                                (h, 1),
+                                1.0,
+                                false,
+                            );
+                            dw
+                        },
+                    )
+                    .reduce(
+                        || vec![0f32; v * h],
+                        |mut a, b| {
+                            a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
+                            a
+                        },
+                    );
+                (dx, dw)
+            },
+        )?;
         Ok((
             Some(out_tensor(dx, x.dims(), x)?),
             Some(out_tensor(dw, w.dims(), w)?),
@@ -1185,7 +1244,11 @@ mod tests {
         let logits = (Tensor::from_vec(x, (rows, v), &Device::Cpu).unwrap() * 3.0).unwrap();
         compare(
             std::slice::from_ref(&logits),
-            &|t| cross_entropy(&t[0], targets.clone(), weights.clone())?.narrow(1, 0, 1)?.squeeze(1),
+            &|t| {
+                cross_entropy(&t[0], targets.clone(), weights.clone())?
+                    .narrow(1, 0, 1)?
+                    .squeeze(1)
+            },
             &|t| cross_entropy_composed(&t[0], &targets, &weights),
             1e-4,
         );
@@ -1206,7 +1269,12 @@ mod tests {
             .unwrap();
         for (i, c) in cols.iter().enumerate() {
             assert_eq!(c[1] as u32, want_arg[i], "row {i}: arg-max");
-            assert!((c[2] - want_lse[i]).abs() < 1e-4, "row {i}: lse {} vs {}", c[2], want_lse[i]);
+            assert!(
+                (c[2] - want_lse[i]).abs() < 1e-4,
+                "row {i}: lse {} vs {}",
+                c[2],
+                want_lse[i]
+            );
         }
         assert!(cross_entropy(&logits, vec![v as u32; rows], weights.clone()).is_err());
         // The same through the head's weight without the logits: more rows than one block
@@ -1214,7 +1282,13 @@ mod tests {
         let (rows, v, hid) = (75, 301, 12);
         let targets: Vec<u32> = (0..rows as u32).map(|i| (i * 131) % v as u32).collect();
         let weights: Vec<f32> = (0..rows)
-            .map(|i| if (32..64).contains(&i) { 0.0 } else { [1.0, 0.5, 3.0][i % 3] })
+            .map(|i| {
+                if (32..64).contains(&i) {
+                    0.0
+                } else {
+                    [1.0, 0.5, 3.0][i % 3]
+                }
+            })
             .collect();
         compare(
             &[randn(&[rows, hid], 18), randn(&[v, hid], 19)],

@@ -317,7 +317,9 @@ mod tests {
     #[test]
     fn reductions_match_plain_loops() {
         for n in [0usize, 1, 15, 16, 17, 33, 100] {
-            let xs: Vec<f32> = (0..n).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.37).collect();
+            let xs: Vec<f32> = (0..n)
+                .map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.37)
+                .collect();
             let want_sum: f64 = xs.iter().map(|&x| x as f64).sum();
             assert!((sum(&xs) as f64 - want_sum).abs() < 1e-4, "sum of {n}");
             let want_max = xs.iter().copied().fold(f32::NEG_INFINITY, f32::max);

@@ -27,8 +27,8 @@ use qwen25vl::vocab::ExtendedVocab;
 use qwen25vl::{ForwardInput, ForwardMode, Grid, Qwen25VL};
 
 use crate::prompt::IMAGE_PLACEHOLDER;
-use crate::train::loss::Logits;
 pub use crate::tiny_tokenizer::{tiny_tokenizer, TINY_VOCAB};
+use crate::train::loss::Logits;
 use crate::vocab::{extend_tokenizer, FantasyTokens};
 
 mod base;

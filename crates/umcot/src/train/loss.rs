@@ -306,7 +306,9 @@ mod tests {
     fn fused_masked_ce_matches_the_composition() -> Result<()> {
         let dev = Device::Cpu;
         let (n, v) = (6, 50);
-        let vals: Vec<f32> = (0..n * v).map(|i| ((i * 7919) % 101) as f32 / 17.0 - 3.0).collect();
+        let vals: Vec<f32> = (0..n * v)
+            .map(|i| ((i * 7919) % 101) as f32 / 17.0 - 3.0)
+            .collect();
         let logits = Var::from_vec(vals, (n, v), &dev)?;
         let arg0 = logits.as_tensor().argmax(D::Minus1)?.to_vec1::<u32>()?[0];
         let tgt = Tensor::new(&[arg0, 3, 49, 0, 7, 7], &dev)?;

@@ -21,12 +21,12 @@ use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 use super::algorithm::{train_iteration, BranchModel, IterationStats, StepSettings};
-use super::loss::Logits;
 use super::batching::{mode_batch, render_all, Rendered};
 use super::checkpoint::{optimizer, CheckpointDir};
 use super::config::TrainConfig;
 use super::dist::DistEnv;
 use super::frames::frame_store;
+use super::loss::Logits;
 use super::optim::AdamW;
 use super::optim::CosineSchedule;
 use super::runloop::{
