@@ -813,8 +813,9 @@ impl CustomOp2 for LinearCrossEntropyOp {
 
 /// Per-row weighted cross-entropy of the logits `x wᵀ` (`x` `(N, H)`, `w` `(V, H)`, CPU f32)
 /// without materialising them, as one fused node with gradients for `x` and `w`: the same
-/// `(N, 3)` as [`cross_entropy`] of `x.matmul(wᵀ)`. Scratch per thread: a `V x H` partial weight
-/// gradient and a `32 x V` logits block.
+/// `(N, 3)` as [`cross_entropy`] of `x.matmul(wᵀ)`. Scratch: a `32 x V` logits block per task,
+/// and in the backward a `V x H` partial weight gradient per rayon split (a few per thread,
+/// summed at the end).
 pub fn linear_cross_entropy(
     x: &Tensor,
     w: &Tensor,

@@ -26,8 +26,8 @@ pub enum Logits {
 }
 
 /// Heads up to this many elements (`V x H`) take the fused cross-entropy through the head
-/// ([`qwen25vl::fused::linear_cross_entropy`] keeps one weight gradient of that size per
-/// thread); larger ones materialise the logits.
+/// ([`qwen25vl::fused::linear_cross_entropy`]'s backward keeps a few partial weight gradients of
+/// that size per thread); larger ones materialise the logits.
 const FUSED_HEAD_MAX: usize = 1 << 24;
 
 impl Logits {
