@@ -2,12 +2,13 @@
 //!
 //! candle 0.11's CPU `conv2d` is a direct loop nest (no im2col), which made VQ-VAE encoding 3x
 //! slower than PyTorch. Inference (no gradient tracked through the weights or the input) on a
-//! CPU f32 tensor unrolls the input patches into a `[N * OH * OW, C * K * K]` matrix and
-//! multiplies it with the weights in one matrix product; everything else (training the domain
+//! CPU f32 tensor unrolls the input patches into a `[N, C * K * K, OH * OW]` matrix (one row
+//! per kernel tap) and multiplies the weights with it, which gives NCHW directly; everything else (training the domain
 //! tokenizer, other devices) keeps candle's op, which has a backward.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, Result, Shape, Tensor};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// A convolution with its stride and padding (state-dict keys `weight`, `bias`).
 #[derive(Clone, Debug)]
@@ -53,20 +54,29 @@ impl Conv2d {
         }
         let oh = (h + 2 * p - k) / s + 1;
         let ow = (wd + 2 * p - k) / s + 1;
-        let cols = if k == 1 && s == 1 && p == 0 {
-            // A 1x1 convolution is a product over channels: [N, HW, C].
-            x.flatten_from(2)?.transpose(1, 2)?
+        let w2 = w.reshape((oc, c * k * k))?;
+        // [OC, CKK] x [N, CKK, OH*OW] -> [N, OC, OH*OW]: the output is NCHW as it comes out of
+        // the product, so nothing is transposed or copied afterwards.
+        let y = if k == 1 && s == 1 && p == 0 {
+            // A 1x1 convolution is a product over channels of the input as it lies.
+            let y = w2.broadcast_matmul(&x.contiguous()?.flatten_from(2)?)?;
+            match self.inner.bias() {
+                Some(b) => y.broadcast_add(&b.reshape((oc, 1))?)?,
+                None => y,
+            }
         } else {
-            x.contiguous()?.apply_op1_no_bwd(&Im2Col { k, s, p })?
+            // The bias rides along as a last column of the weights against a row of ones.
+            let bias = self.inner.bias().is_some();
+            let w2 = match self.inner.bias() {
+                Some(b) => Tensor::cat(&[&w2, &b.reshape((oc, 1))?], 1)?,
+                None => w2,
+            };
+            let cols = x
+                .contiguous()?
+                .apply_op1_no_bwd(&Im2Col { k, s, p, bias })?;
+            w2.broadcast_matmul(&cols)?
         };
-        let w2 = w.reshape((oc, c * k * k))?.t()?;
-        // [N, OH*OW, C*K*K] x [C*K*K, OC] -> [N, OH*OW, OC]
-        let y = cols.broadcast_matmul(&w2)?;
-        let y = match self.inner.bias() {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
-        };
-        y.transpose(1, 2)?.reshape((n, oc, oh, ow))?.contiguous()
+        y.reshape((n, oc, oh, ow))
     }
 }
 
@@ -80,13 +90,16 @@ impl Module for Conv2d {
     }
 }
 
-/// `[N, C, H, W]` -> `[N, OH * OW, C * K * K]`: each output position's receptive field in
-/// `(c, ky, kx)` order (the weights' order), zeros where it hangs over the padded border.
+/// `[N, C, H, W]` -> `[N, C * K * K (+ 1), OH * OW]`: row `(c, ky, kx)` (the weights' order)
+/// holds that tap of every output position, zeros where it hangs over the padded border; with
+/// `bias` a last row of ones. Rows are filled a run of output columns at a time, so a stride-1
+/// kernel copies whole image rows instead of `K` values per position.
 #[derive(Debug, Clone, Copy)]
 struct Im2Col {
     k: usize,
     s: usize,
     p: usize,
+    bias: bool,
 }
 
 impl CustomOp1 for Im2Col {
@@ -107,36 +120,57 @@ impl CustomOp1 for Im2Col {
         let (k, s, p) = (self.k, self.s, self.p);
         let oh = (h + 2 * p - k) / s + 1;
         let ow = (w + 2 * p - k) / s + 1;
-        let row = c * k * k;
-        let mut out = vec![0f32; n * oh * ow * row];
-        out.par_chunks_mut(ow * row)
+        let plane = oh * ow;
+        let rows = c * k * k + usize::from(self.bias);
+        // Every element is written below (copied, or zero where the tap is over the border),
+        // so the buffer is not cleared first: at 64 px that memset cost a third of the copy.
+        let mut out: Vec<f32> = Vec::with_capacity(n * rows * plane);
+        // One task per (image, row): a row is one tap (ci, ky, kx) over all output positions.
+        out.spare_capacity_mut()[..n * rows * plane]
+            .par_chunks_mut(plane)
             .enumerate()
-            .for_each(|(ny, chunk)| {
-                let (img, oy) = (ny / oh, ny % oh);
-                let xi = &x[img * c * h * w..(img + 1) * c * h * w];
-                for ox in 0..ow {
-                    let r = &mut chunk[ox * row..(ox + 1) * row];
-                    for ci in 0..c {
-                        for ky in 0..k {
-                            let iy = (oy * s + ky) as isize - p as isize;
-                            if iy < 0 || iy >= h as isize {
-                                continue;
-                            }
-                            let src = &xi[ci * h * w + iy as usize * w..][..w];
-                            let dst = &mut r[(ci * k + ky) * k..(ci * k + ky) * k + k];
-                            // The kernel columns that land inside the row, copied at once.
-                            let x0 = (ox * s) as isize - p as isize;
-                            let lo = (-x0).max(0) as usize;
-                            let hi = ((w as isize - x0).min(k as isize)).max(0) as usize;
-                            if lo < hi {
-                                let from = (x0 + lo as isize) as usize;
-                                dst[lo..hi].copy_from_slice(&src[from..from + hi - lo]);
-                            }
+            .for_each(|(nr, dst)| {
+                // SAFETY: f32 has no invalid bit patterns; each element is written before the
+                // buffer is read (every branch below fills the whole row).
+                let dst: &mut [f32] =
+                    unsafe { &mut *(dst as *mut [MaybeUninit<f32>] as *mut [f32]) };
+                let (img, r) = (nr / rows, nr % rows);
+                if r == c * k * k {
+                    dst.fill(1.0);
+                    return;
+                }
+                let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
+                let src = &x[(img * c + ci) * h * w..][..h * w];
+                // Output columns whose input column `ox * s + kx - p` is inside the image.
+                let ox_lo = p.saturating_sub(kx).div_ceil(s);
+                let ox_hi = ((w + p).saturating_sub(kx)).div_ceil(s).min(ow);
+                if ox_lo >= ox_hi {
+                    dst.fill(0.0);
+                    return;
+                }
+                for oy in 0..oh {
+                    let d = &mut dst[oy * ow..(oy + 1) * ow];
+                    let iy = (oy * s + ky) as isize - p as isize;
+                    if iy < 0 || iy >= h as isize {
+                        d.fill(0.0);
+                        continue;
+                    }
+                    d[..ox_lo].fill(0.0);
+                    d[ox_hi..].fill(0.0);
+                    let line = &src[iy as usize * w..][..w];
+                    let x0 = ox_lo * s + kx - p;
+                    if s == 1 {
+                        d[ox_lo..ox_hi].copy_from_slice(&line[x0..x0 + ox_hi - ox_lo]);
+                    } else {
+                        for (j, o) in d[ox_lo..ox_hi].iter_mut().enumerate() {
+                            *o = line[x0 + j * s];
                         }
                     }
                 }
             });
-        Ok((CpuStorage::F32(out), Shape::from((n, oh * ow, row))))
+        // SAFETY: the loop above wrote all `n * rows * plane` elements.
+        unsafe { out.set_len(n * rows * plane) };
+        Ok((CpuStorage::F32(out), Shape::from((n, rows, plane))))
     }
 }
 
@@ -158,6 +192,17 @@ mod tests {
     }
 
     fn conv(k: usize, stride: usize, padding: usize, cin: usize, cout: usize) -> Conv2d {
+        conv_with(k, stride, padding, cin, cout, true)
+    }
+
+    fn conv_with(
+        k: usize,
+        stride: usize,
+        padding: usize,
+        cin: usize,
+        cout: usize,
+        bias: bool,
+    ) -> Conv2d {
         let cfg = Conv2dConfig {
             padding,
             stride,
@@ -168,20 +213,25 @@ mod tests {
         let scale = 1.0 / ((cin * k * k) as f64).sqrt();
         let w = (uniform((cout, cin, k, k), seed).unwrap() * scale).unwrap();
         let b = (uniform(cout, seed + 1).unwrap() * scale).unwrap();
-        Conv2d::new(candle_nn::Conv2d::new(w, Some(b), cfg))
+        Conv2d::new(candle_nn::Conv2d::new(w, bias.then_some(b), cfg))
     }
 
     /// im2col + gemm equals candle's convolution for the VQ-VAE's kernel shapes, odd sizes.
     #[test]
     fn im2col_matches_candle_conv2d() -> Result<()> {
         let dev = Device::Cpu;
-        for (k, s, p, cin, cout, h, w) in [
+        for ((k, s, p, cin, cout, h, w), bias) in [
             (3, 1, 1, 5, 7, 9, 11),
             (3, 2, 0, 4, 6, 10, 7),
+            (3, 2, 1, 3, 4, 8, 9),
+            (3, 2, 2, 2, 3, 5, 6),
             (1, 1, 0, 8, 3, 5, 5),
             (3, 1, 0, 2, 2, 3, 4),
-        ] {
-            let c = conv(k, s, p, cin, cout);
+        ]
+        .into_iter()
+        .flat_map(|shape| [(shape, true), (shape, false)])
+        {
+            let c = conv_with(k, s, p, cin, cout, bias);
             let x = uniform((2, cin, h, w), (h * 100 + w) as u64)?.to_device(&dev)?;
             assert!(c.fast_path(&x));
             let fast = c.forward(&x)?;
@@ -192,7 +242,7 @@ mod tests {
                 .flatten_all()?
                 .max(0)?
                 .to_scalar::<f32>()?;
-            assert!(d < 1e-4, "k{k} s{s} p{p}: differs by {d}");
+            assert!(d < 1e-4, "k{k} s{s} p{p} bias {bias}: differs by {d}");
         }
         Ok(())
     }

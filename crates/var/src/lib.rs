@@ -12,6 +12,7 @@ pub mod config;
 pub mod conv;
 pub mod generate;
 pub mod image_io;
+pub mod norm;
 pub mod quant;
 pub mod recon;
 pub mod resample;

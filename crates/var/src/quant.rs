@@ -5,8 +5,9 @@ use crate::config::VqVaeConfig;
 use crate::conv::Conv2d;
 use crate::resample::Resamplers;
 use crate::vae::conv;
-use candle_core::{DType, Module, Result, Tensor};
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 
 /// `Phi`: `h·(1-r) + conv3x3(h)·r`.
 #[derive(Clone, Debug)]
@@ -160,6 +161,14 @@ impl Quantizer {
         let zz = z.sqr()?.sum_keepdim(1)?; // N,1
         let ee = emb.sqr()?.sum(1)?.unsqueeze(0)?; // 1,V
         let ze = z.matmul(&emb.t()?)?; // N,V
+        if ze.device().is_cpu() && ze.dtype() == DType::F32 {
+            // The same f32 operations per element, without the three N x V temporaries.
+            let op = NearestOp {
+                zz: zz.flatten_all()?.to_vec1()?,
+                ee: ee.flatten_all()?.to_vec1()?,
+            };
+            return ze.contiguous()?.apply_op1_no_bwd(&op);
+        }
         let d = zz.broadcast_add(&ee)?.broadcast_sub(&(ze * 2.0)?)?;
         d.argmin(1)
     }
@@ -309,6 +318,47 @@ impl Quantizer {
     }
 }
 
+/// Row-wise `argmin_j (zz[i] + ee[j]) - 2 ze[i, j]` of `ze` `[N, V]` (the first index on ties,
+/// as `argmin`), computed in the same order as the composed ops.
+struct NearestOp {
+    zz: Vec<f32>,
+    ee: Vec<f32>,
+}
+
+impl CustomOp1 for NearestOp {
+    fn name(&self) -> &'static str {
+        "nearest-code"
+    }
+
+    fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(v) = st else {
+            candle_core::bail!("nearest: expected f32");
+        };
+        let (Some((a, b)), [n, vocab]) = (l.contiguous_offsets(), l.dims()) else {
+            candle_core::bail!("nearest: expected a contiguous [N, V] matrix");
+        };
+        let (n, vocab) = (*n, *vocab);
+        if self.zz.len() != n || self.ee.len() != vocab {
+            candle_core::bail!("nearest: norms do not match the {n} x {vocab} products");
+        }
+        let idx: Vec<u32> = v[a..b]
+            .par_chunks(vocab)
+            .zip(self.zz.par_iter())
+            .map(|(row, &zz)| {
+                let (mut best, mut at) = (f32::INFINITY, 0usize);
+                for (j, (&ze, &ee)) in row.iter().zip(&self.ee).enumerate() {
+                    let d = (zz + ee) - ze * 2.0;
+                    if d < best {
+                        (best, at) = (d, j);
+                    }
+                }
+                at as u32
+            })
+            .collect();
+        Ok((CpuStorage::U32(idx), Shape::from(n)))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -323,5 +373,40 @@ mod tests {
         assert!((ticks[1] - 0.361111).abs() < 1e-6);
         assert_eq!(phi_index(0, 4, 2), 0);
         assert_eq!(phi_index(3, 4, 2), 1);
+    }
+
+    /// The fused nearest-code search picks what the composed distance matrix's argmin picks,
+    /// ties included (duplicated codebook rows).
+    #[test]
+    fn nearest_matches_the_composed_argmin() -> Result<()> {
+        use rand::{Rng, SeedableRng};
+        let dev = candle_core::Device::Cpu;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut rand =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
+        let (n, v, c) = (37, 50, 8);
+        let mut codes = rand(v * c);
+        codes.copy_within(0..c, 7 * c); // row 7 duplicates row 0: a tie
+        let emb = Tensor::from_vec(codes, (v, c), &dev)?;
+        let mut zs = rand(n * c);
+        zs[..c].copy_from_slice(&emb.get(0)?.to_vec1::<f32>()?);
+        let z = Tensor::from_vec(zs, (n, c), &dev)?;
+        let q = Quantizer {
+            embedding: emb.clone(),
+            phis: vec![],
+            patch_nums: vec![1],
+            resamplers: Resamplers::new(&[1], &dev)?,
+            vocab_size: v,
+            cvae: c,
+        };
+        let fused = q.nearest(&z)?.to_vec1::<u32>()?;
+        let zz = z.sqr()?.sum_keepdim(1)?;
+        let ee = emb.sqr()?.sum(1)?.unsqueeze(0)?;
+        let d = zz
+            .broadcast_add(&ee)?
+            .broadcast_sub(&(z.matmul(&emb.t()?)? * 2.0)?)?;
+        assert_eq!(fused, d.argmin(1)?.to_vec1::<u32>()?);
+        assert_eq!(fused[0], 0, "the first of two equal codes");
+        Ok(())
     }
 }

@@ -2,12 +2,14 @@
 //! equal the state-dict keys (`encoder.down.0.block.1.conv2.weight`, ...).
 //!
 //! Every op here has a backward in candle (composed group norm and softmax), so the same code
-//! serves inference and the domain-tokenizer training.
+//! serves inference and the domain-tokenizer training; CPU inference takes the fused
+//! convolution and norm kernels of [`crate::conv`] and [`crate::norm`].
 
 use crate::config::VqVaeConfig;
 use crate::conv::Conv2d;
+use crate::norm::Normalize;
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Conv2dConfig, GroupNorm, VarBuilder};
+use candle_nn::{Conv2dConfig, VarBuilder};
 
 /// A `Conv2d` with the given kernel, stride and padding.
 pub fn conv(
@@ -27,16 +29,16 @@ pub fn conv(
 }
 
 /// `Normalize(C)`: GroupNorm with 32 groups, eps 1e-6, affine.
-fn normalize(vb: VarBuilder, c: usize) -> Result<GroupNorm> {
-    candle_nn::group_norm(32, c, 1e-6, vb)
+fn normalize(vb: VarBuilder, c: usize) -> Result<Normalize> {
+    Normalize::new(vb, c)
 }
 
 /// `ResnetBlock`: two GN-SiLU-conv3x3 stages and a 1x1 `nin_shortcut` when widths differ.
 #[derive(Clone, Debug)]
 pub struct ResnetBlock {
-    norm1: GroupNorm,
+    norm1: Normalize,
     conv1: Conv2d,
-    norm2: GroupNorm,
+    norm2: Normalize,
     conv2: Conv2d,
     nin_shortcut: Option<Conv2d>,
 }
@@ -60,8 +62,8 @@ impl ResnetBlock {
 
 impl Module for ResnetBlock {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = self.conv1.forward(&self.norm1.forward(x)?.silu()?)?;
-        let h = self.conv2.forward(&self.norm2.forward(&h)?.silu()?)?;
+        let h = self.conv1.forward(&self.norm1.forward_silu(x)?)?;
+        let h = self.conv2.forward(&self.norm2.forward_silu(&h)?)?;
         match &self.nin_shortcut {
             Some(s) => s.forward(x)? + h,
             None => x + h,
@@ -72,7 +74,7 @@ impl Module for ResnetBlock {
 /// `AttnBlock`: single-head spatial self-attention with a fused `qkv` 1x1 conv.
 #[derive(Clone, Debug)]
 pub struct AttnBlock {
-    norm: GroupNorm,
+    norm: Normalize,
     qkv: Conv2d,
     proj_out: Conv2d,
     c: usize,
@@ -196,7 +198,7 @@ pub struct Encoder {
     conv_in: Conv2d,
     down: Vec<Level<Downsample>>,
     mid: Mid,
-    norm_out: GroupNorm,
+    norm_out: Normalize,
     conv_out: Conv2d,
 }
 
@@ -254,7 +256,7 @@ impl Module for Encoder {
             h = lvl.forward(h)?;
         }
         let h = self.mid.forward(&h)?;
-        self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?)
+        self.conv_out.forward(&self.norm_out.forward_silu(&h)?)
     }
 }
 
@@ -265,7 +267,7 @@ pub struct Decoder {
     mid: Mid,
     /// Indexed by level (key index); executed from the last to the first.
     up: Vec<Level<Upsample>>,
-    norm_out: GroupNorm,
+    norm_out: Normalize,
     conv_out: Conv2d,
 }
 
@@ -326,6 +328,6 @@ impl Module for Decoder {
         for lvl in self.up.iter().rev() {
             h = lvl.forward(h)?;
         }
-        self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?)
+        self.conv_out.forward(&self.norm_out.forward_silu(&h)?)
     }
 }

@@ -1,0 +1,258 @@
+//! Vectorised f32 math over slices, shared by the model's fused ops and the VAR tokenizer's
+//! kernels: a branch-free `exp` (Cephes' polynomial), SiLU, sums and maxima over 16 lanes,
+//! compiled for AVX-512F or AVX2 where the CPU has them. The same bits on every x86-64 CPU: the
+//! order of the additions is the code's and no fused multiply-adds are formed.
+
+/// Below this, `exp` returns 0 (`e^x` underflows f32).
+const EXP_LO: f32 = -87.336_55;
+/// Above this, `exp` returns infinity.
+const EXP_HI: f32 = 88.722_83;
+
+/// `e^x` by range reduction to `[-ln2/2, ln2/2]` and Cephes' degree-6 polynomial (about 1 ulp,
+/// as libm's `expf`), written without branches so that loops over slices vectorise. NaN stays
+/// NaN, `-inf` gives 0.
+#[inline(always)]
+fn exp_one(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // 1.5 * 2^23: adding and subtracting it rounds to the nearest integer.
+    const ROUND: f32 = 12_582_912.0;
+    let xc = x.clamp(EXP_LO, EXP_HI);
+    let t = xc * LOG2E + ROUND;
+    let n = t - ROUND;
+    // The integer n read from t's low mantissa bits (`as i32` would not vectorise).
+    let ni = (t.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
+    let r = xc - n * LN2_HI - n * LN2_LO;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 0.166_666_65)
+        * r
+        + 0.5;
+    let p = p * (r * r) + r + 1.0;
+    // 2^n in two halves, so that n = 128 (x near EXP_HI) overflows to infinity correctly.
+    let h = ni >> 1;
+    let s1 = f32::from_bits(((h + 127) as u32) << 23);
+    let s2 = f32::from_bits((((ni - h) + 127) as u32) << 23);
+    let y = p * s1 * s2;
+    let y = if x < EXP_LO { 0.0 } else { y };
+    let y = if x > EXP_HI { f32::INFINITY } else { y };
+    if x.is_nan() {
+        x
+    } else {
+        y
+    }
+}
+
+/// Lanes of the reductions below: 16 independent partial sums (one AVX-512 register, two AVX2
+/// ones). The order of the additions is fixed by the code, not by the instruction set, so every
+/// x86-64 CPU gets the same bits.
+const LANES: usize = 16;
+
+/// `x <- e^(x - shift)` for every element; returns the sum of the results when `SUM`.
+#[inline(always)]
+fn exp_shift_body<const SUM: bool>(xs: &mut [f32], shift: f32) -> f32 {
+    let mut acc = [0f32; LANES];
+    let mut chunks = xs.chunks_exact_mut(LANES);
+    for c in &mut chunks {
+        for (a, x) in acc.iter_mut().zip(c.iter_mut()) {
+            *x = exp_one(*x - shift);
+            if SUM {
+                *a += *x;
+            }
+        }
+    }
+    let mut tail = 0f32;
+    for x in chunks.into_remainder() {
+        *x = exp_one(*x - shift);
+        tail += *x;
+    }
+    if SUM {
+        fold_lanes(acc) + tail
+    } else {
+        0.0
+    }
+}
+
+/// The sum of the 16 lanes in a fixed order.
+#[inline(always)]
+fn fold_lanes(acc: [f32; LANES]) -> f32 {
+    let mut h = [0f32; LANES / 2];
+    for i in 0..LANES / 2 {
+        h[i] = acc[i] + acc[i + LANES / 2];
+    }
+    let q = [h[0] + h[4], h[1] + h[5], h[2] + h[6], h[3] + h[7]];
+    (q[0] + q[2]) + (q[1] + q[3])
+}
+
+#[inline(always)]
+fn exp_shift_only(xs: &mut [f32], shift: f32) {
+    exp_shift_body::<false>(xs, shift);
+}
+
+#[inline(always)]
+fn sum_body(xs: &[f32]) -> f32 {
+    let mut acc = [0f32; LANES];
+    let mut chunks = xs.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (a, x) in acc.iter_mut().zip(c) {
+            *a += *x;
+        }
+    }
+    fold_lanes(acc) + chunks.remainder().iter().sum::<f32>()
+}
+
+#[inline(always)]
+fn max_body(xs: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let mut chunks = xs.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (a, x) in acc.iter_mut().zip(c) {
+            *a = a.max(*x);
+        }
+    }
+    let m = acc.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    chunks.remainder().iter().copied().fold(m, f32::max)
+}
+
+/// Runs one of the bodies above compiled for AVX-512F, AVX2 + FMA or the baseline, whichever the
+/// CPU has (the same bits on each: no fused multiply-adds are formed).
+macro_rules! dispatch {
+    ($body:expr, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx512f")]
+            unsafe fn v4($($arg: $ty),*) -> $ret {
+                $body($($arg),*)
+            }
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn v3($($arg: $ty),*) -> $ret {
+                $body($($arg),*)
+            }
+            if std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has the features the function is compiled for.
+                return unsafe { v4($($arg),*) };
+            }
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                // SAFETY: as above.
+                return unsafe { v3($($arg),*) };
+            }
+        }
+        $body($($arg),*)
+    }};
+}
+
+/// `x <- e^x` for every element, vectorised (AVX-512 or AVX2 where the CPU has it). The same
+/// bits on every x86-64 CPU: the polynomial has no fused multiply-adds.
+pub fn exp_in_place(xs: &mut [f32]) {
+    exp_shifted(xs, 0.0)
+}
+
+/// `x <- e^(x - shift)` for every element (one pass; see [`exp_in_place`]).
+pub fn exp_shifted(xs: &mut [f32], shift: f32) {
+    dispatch!(exp_shift_only, (xs: &mut [f32], shift: f32) -> ())
+}
+
+/// `x <- e^(x - shift)` for every element, returning the sum of the results (the softmax's
+/// normaliser in one pass over the row).
+pub fn exp_shifted_sum(xs: &mut [f32], shift: f32) -> f32 {
+    dispatch!(exp_shift_body::<true>, (xs: &mut [f32], shift: f32) -> f32)
+}
+
+/// The sum of `xs`, vectorised over 16 lanes (a fixed order, not the left-to-right one).
+pub fn sum(xs: &[f32]) -> f32 {
+    dispatch!(sum_body, (xs: &[f32]) -> f32)
+}
+
+/// The largest element of `xs` (`-inf` when empty; NaN entries are skipped, as `f32::max`
+/// does).
+pub fn max(xs: &[f32]) -> f32 {
+    dispatch!(max_body, (xs: &[f32]) -> f32)
+}
+
+#[inline(always)]
+fn silu_body(xs: &mut [f32]) {
+    for x in xs.iter_mut() {
+        *x /= 1.0 + exp_one(-*x);
+    }
+}
+
+/// `x <- x / (1 + e^-x)` (SiLU, as candle's `silu`) for every element, vectorised like
+/// [`exp_in_place`].
+pub fn silu_in_place(xs: &mut [f32]) {
+    dispatch!(silu_body, (xs: &mut [f32]) -> ())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Against f64's exp over the whole useful range: relative error within 2 ulp; the edges
+    /// (underflow, overflow, -inf, NaN) as libm.
+    #[test]
+    fn exp_is_accurate_and_handles_the_edges() {
+        let mut worst = 0f64;
+        let mut xs: Vec<f32> = (0..200_001)
+            .map(|i| -87.0 + 175.0 * i as f32 / 200_000.0)
+            .collect();
+        let want: Vec<f64> = xs.iter().map(|&x| (x as f64).exp()).collect();
+        exp_in_place(&mut xs);
+        for (&got, &w) in xs.iter().zip(&want) {
+            if w < f32::MAX as f64 {
+                worst = worst.max(((got as f64) - w).abs() / w);
+            }
+        }
+        assert!(worst < 2.5e-7, "worst relative error {worst}");
+        let mut edge = [f32::NEG_INFINITY, -100.0, 0.0, 100.0, f32::NAN, 88.0];
+        exp_in_place(&mut edge);
+        assert_eq!(edge[0], 0.0);
+        assert_eq!(edge[1], 0.0);
+        assert_eq!(edge[2], 1.0);
+        assert_eq!(edge[3], f32::INFINITY);
+        assert!(edge[4].is_nan());
+        assert!((edge[5] as f64 / 88f64.exp() - 1.0).abs() < 1e-6);
+    }
+
+    /// The vectorised reductions against plain loops, on lengths around the 16 lanes.
+    #[test]
+    fn reductions_match_plain_loops() {
+        for n in [0usize, 1, 15, 16, 17, 33, 100] {
+            let xs: Vec<f32> = (0..n)
+                .map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.37)
+                .collect();
+            let want_sum: f64 = xs.iter().map(|&x| x as f64).sum();
+            assert!((sum(&xs) as f64 - want_sum).abs() < 1e-4, "sum of {n}");
+            let want_max = xs.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            assert_eq!(max(&xs), want_max, "max of {n}");
+            let mut e = xs.clone();
+            let s = exp_shifted_sum(&mut e, 1.5);
+            let mut want_total = 0f64;
+            for (got, &x) in e.iter().zip(&xs) {
+                let w = ((x - 1.5) as f64).exp();
+                want_total += w;
+                assert!((*got as f64 - w).abs() <= 3e-7 * w, "exp of {x} - 1.5");
+            }
+            assert!((s as f64 - want_total).abs() < 1e-5 * want_total.max(1.0));
+            let mut e2 = xs.clone();
+            exp_shifted(&mut e2, 1.5);
+            assert_eq!(e, e2, "exp_shifted and exp_shifted_sum agree");
+        }
+        assert_eq!(max(&[1.0, f32::NAN, 3.0]), 3.0);
+    }
+
+    /// SiLU against f64's `x / (1 + e^-x)`, lengths around the lanes, the tails included.
+    #[test]
+    fn silu_matches_f64() {
+        for n in [1usize, 16, 37] {
+            let xs: Vec<f32> = (0..n).map(|i| (i as f32 - 18.0) * 0.9).collect();
+            let mut got = xs.clone();
+            silu_in_place(&mut got);
+            for (&g, &x) in got.iter().zip(&xs) {
+                let w = x as f64 / (1.0 + (-(x as f64)).exp());
+                assert!(
+                    (g as f64 - w).abs() <= 1e-6 * w.abs().max(1.0),
+                    "silu({x}) = {g}, want {w}"
+                );
+            }
+        }
+    }
+}
