@@ -28,7 +28,7 @@ pub struct Args {
     /// `--checkpoint`).
     #[arg(long)]
     agent: String,
-    /// The policy checkpoint (a run's `checkpoints/step-N` or its `model` directory).
+    /// The policy checkpoint: a run's `checkpoints/step-N` (or its `model` directory), or the run, its `checkpoints` directory or `checkpoints/latest` for the newest.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// Reasoning mode of the policy: non_cot (default, the paper's inference), t_cot, v_cot or

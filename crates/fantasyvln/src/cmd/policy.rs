@@ -20,7 +20,7 @@ pub enum Cmd {
 /// Arguments of `fantasyvln policy bench`.
 #[derive(clap::Args)]
 pub struct BenchArgs {
-    /// The policy checkpoint (a run's `checkpoints/step-N` or its `model` directory).
+    /// The policy checkpoint: a run's `checkpoints/step-N` (or its `model` directory), or the run, its `checkpoints` directory or `checkpoints/latest` for the newest.
     #[arg(long)]
     checkpoint: PathBuf,
     /// Reasoning modes to time, comma-separated (non_cot, t_cot, v_cot, mm_cot).

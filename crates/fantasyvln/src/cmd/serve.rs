@@ -28,7 +28,7 @@ pub enum Cmd {
 /// The policy and the limits.
 #[derive(clap::Args, Clone)]
 pub struct PolicyArgs {
-    /// The policy checkpoint (a run's `checkpoints/step-N` or its `model` directory).
+    /// The policy checkpoint: a run's `checkpoints/step-N` (or its `model` directory), or the run, its `checkpoints` directory or `checkpoints/latest` for the newest.
     #[arg(long, required = true)]
     checkpoint: Option<PathBuf>,
     /// Reasoning mode: non_cot (default), t_cot, v_cot or mm_cot (the reply then carries the

@@ -2,15 +2,21 @@
 //! show"): the export against an independent re-derivation of every slice, the per-mode record
 //! contents, resumption, the `openai` annotator against a local server (interrupted and
 //! resumed without re-asking), garbage answers, and bad input.
+//!
+//! These live in the binary's crate, not in `umcot`'s, because they generate their dataset
+//! with the embedded simulator: the method crate does not depend on `housesim`, not even for
+//! its tests.
 
-mod common;
+mod prepare_support;
 
 use std::collections::{HashMap, HashSet};
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
-use common::{completion, dataset, good_answer, rederive, Expected, FakeServer, HashEncoder};
+use prepare_support::{
+    completion, dataset, good_answer, rederive, Expected, FakeServer, HashEncoder,
+};
 use umcot::annotate::openai::{OpenAiAnnotator, OpenAiConfig};
 use umcot::annotate::template::TemplateAnnotator;
 use umcot::annotate::{AnnotateError, AnnotationInput, Annotator, SECTIONS};
