@@ -100,18 +100,33 @@ impl NavModel {
     ///
     /// A domain base (`spec.base_adapter`) that holds its tokenizer lends it to the new model.
     pub fn new(spec: &ModelSpec, device: &Device) -> Result<NavModel> {
+        Self::build(spec.clone(), device, spec.base_adapter.as_deref(), |model, ext| {
+            let vocab = ExtendedVocab::extend(model, ext)?;
+            if spec.new_rows_noise > 0.0 {
+                add_row_noise(&vocab, spec.new_rows_noise, spec.seed)?;
+                vocab.install(model)?;
+            }
+            // Per-layer seeds: the language-model adapters do not depend on `lora_vision`.
+            apply_lora(model.linears_mut(), &spec.lora(), spec.seed)?;
+            Ok(vocab)
+        })
+    }
+
+    /// The base of `spec` (tokenizer and architecture from `saved` when it holds them), its
+    /// tokenizer extended by the FantasyVLN tokens, and the vocabulary rows and adapters that
+    /// `rows` puts on the model.
+    fn build(
+        spec: ModelSpec,
+        device: &Device,
+        saved: Option<&Path>,
+        rows: impl FnOnce(&mut Qwen25VL, &qwen25vl::vocab::VocabExtension) -> Result<ExtendedVocab>,
+    ) -> Result<NavModel> {
         let (mut model, mut tokenizer, processor, base_config) =
-            base_model(spec, device, spec.base_adapter.as_deref())?;
+            base_model(&spec, device, saved)?;
         let (ext, tokens) = extend_tokenizer(&mut tokenizer)?;
-        let vocab = ExtendedVocab::extend(&mut model, &ext)?;
-        if spec.new_rows_noise > 0.0 {
-            add_row_noise(&vocab, spec.new_rows_noise, spec.seed)?;
-            vocab.install(&mut model)?;
-        }
-        // Per-layer seeds: the language-model adapters do not depend on `lora_vision`.
-        apply_lora(model.linears_mut(), &spec.lora(), spec.seed)?;
+        let vocab = rows(&mut model, &ext)?;
         Ok(NavModel {
-            spec: spec.clone(),
+            spec,
             model,
             vocab,
             tokens,
@@ -130,24 +145,13 @@ impl NavModel {
             .with_context(|| format!("reading {}", spec_path.display()))?;
         let spec: ModelSpec = serde_json::from_str(&text)
             .with_context(|| format!("parsing {}", spec_path.display()))?;
-        let (mut model, mut tokenizer, processor, base_config) =
-            base_model(&spec, device, Some(dir))?;
-        let (_, tokens) = extend_tokenizer(&mut tokenizer)?;
-        let adapter =
-            read_adapter(dir, device).with_context(|| format!("adapter in {}", dir.display()))?;
-        let vocab = adapter.load_into(&mut model)?.with_context(|| {
-            format!("{}: the adapter has no trainable token rows", dir.display())
+        let mut nav = Self::build(spec, device, Some(dir), |model, _| {
+            let adapter = read_adapter(dir, device)
+                .with_context(|| format!("adapter in {}", dir.display()))?;
+            adapter.load_into(model)?.with_context(|| {
+                format!("{}: the adapter has no trainable token rows", dir.display())
+            })
         })?;
-        let mut nav = NavModel {
-            spec,
-            model,
-            vocab,
-            tokens,
-            tokenizer,
-            processor,
-            base_config,
-            cache: HashMap::new(),
-        };
         // A diverged run's weights must not be trained on or evaluated.
         let what = format!(
             "the adapter {}",
