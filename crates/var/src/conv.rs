@@ -90,6 +90,18 @@ impl Module for Conv2d {
     }
 }
 
+/// The f32 elements of a contiguous CPU tensor (the input of the inference kernels here and in
+/// [`crate::norm`] and [`crate::quant`]).
+pub(crate) fn contiguous_f32<'a>(st: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(v) = st else {
+        candle_core::bail!("{what}: expected f32");
+    };
+    let Some((a, b)) = l.contiguous_offsets() else {
+        candle_core::bail!("{what}: expected a contiguous input");
+    };
+    Ok(&v[a..b])
+}
+
 /// `[N, C, H, W]` -> `[N, C * K * K (+ 1), OH * OW]`: row `(c, ky, kx)` (the weights' order)
 /// holds that tap of every output position, zeros where it hangs over the padded border; with
 /// `bias` a last row of ones. Rows are filled a run of output columns at a time, so a stride-1
@@ -108,13 +120,7 @@ impl CustomOp1 for Im2Col {
     }
 
     fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(v) = st else {
-            candle_core::bail!("im2col: expected f32");
-        };
-        let Some((a, b)) = l.contiguous_offsets() else {
-            candle_core::bail!("im2col: expected a contiguous input");
-        };
-        let x = &v[a..b];
+        let x = contiguous_f32(st, l, "im2col")?;
         let [n, c, h, w] = <[usize; 4]>::try_from(l.dims())
             .map_err(|_| candle_core::Error::Msg("im2col: expected rank 4".into()))?;
         let (k, s, p) = (self.k, self.s, self.p);

@@ -90,13 +90,7 @@ impl CustomOp1 for GroupNormOp {
     }
 
     fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(v) = st else {
-            candle_core::bail!("group norm: expected f32");
-        };
-        let Some((a, b)) = l.contiguous_offsets() else {
-            candle_core::bail!("group norm: expected a contiguous input");
-        };
-        let x = &v[a..b];
+        let x = crate::conv::contiguous_f32(st, l, "group norm")?;
         let dims = l.dims();
         let c = dims[1];
         if self.weight.len() != c || self.bias.len() != c {

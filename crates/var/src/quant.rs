@@ -331,17 +331,14 @@ impl CustomOp1 for NearestOp {
     }
 
     fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(v) = st else {
-            candle_core::bail!("nearest: expected f32");
+        let ze = crate::conv::contiguous_f32(st, l, "nearest")?;
+        let [n, vocab] = *l.dims() else {
+            candle_core::bail!("nearest: expected an [N, V] matrix");
         };
-        let (Some((a, b)), [n, vocab]) = (l.contiguous_offsets(), l.dims()) else {
-            candle_core::bail!("nearest: expected a contiguous [N, V] matrix");
-        };
-        let (n, vocab) = (*n, *vocab);
         if self.zz.len() != n || self.ee.len() != vocab {
             candle_core::bail!("nearest: norms do not match the {n} x {vocab} products");
         }
-        let idx: Vec<u32> = v[a..b]
+        let idx: Vec<u32> = ze
             .par_chunks(vocab)
             .zip(self.zz.par_iter())
             .map(|(row, &zz)| {

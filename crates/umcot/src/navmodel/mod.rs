@@ -100,16 +100,21 @@ impl NavModel {
     ///
     /// A domain base (`spec.base_adapter`) that holds its tokenizer lends it to the new model.
     pub fn new(spec: &ModelSpec, device: &Device) -> Result<NavModel> {
-        Self::build(spec.clone(), device, spec.base_adapter.as_deref(), |model, ext| {
-            let vocab = ExtendedVocab::extend(model, ext)?;
-            if spec.new_rows_noise > 0.0 {
-                add_row_noise(&vocab, spec.new_rows_noise, spec.seed)?;
-                vocab.install(model)?;
-            }
-            // Per-layer seeds: the language-model adapters do not depend on `lora_vision`.
-            apply_lora(model.linears_mut(), &spec.lora(), spec.seed)?;
-            Ok(vocab)
-        })
+        Self::build(
+            spec.clone(),
+            device,
+            spec.base_adapter.as_deref(),
+            |model, ext| {
+                let vocab = ExtendedVocab::extend(model, ext)?;
+                if spec.new_rows_noise > 0.0 {
+                    add_row_noise(&vocab, spec.new_rows_noise, spec.seed)?;
+                    vocab.install(model)?;
+                }
+                // Per-layer seeds: the language-model adapters do not depend on `lora_vision`.
+                apply_lora(model.linears_mut(), &spec.lora(), spec.seed)?;
+                Ok(vocab)
+            },
+        )
     }
 
     /// The base of `spec` (tokenizer and architecture from `saved` when it holds them), its
@@ -121,8 +126,7 @@ impl NavModel {
         saved: Option<&Path>,
         rows: impl FnOnce(&mut Qwen25VL, &qwen25vl::vocab::VocabExtension) -> Result<ExtendedVocab>,
     ) -> Result<NavModel> {
-        let (mut model, mut tokenizer, processor, base_config) =
-            base_model(&spec, device, saved)?;
+        let (mut model, mut tokenizer, processor, base_config) = base_model(&spec, device, saved)?;
         let (ext, tokens) = extend_tokenizer(&mut tokenizer)?;
         let vocab = rows(&mut model, &ext)?;
         Ok(NavModel {
