@@ -68,21 +68,8 @@ pub struct Args {
     /// Training seeds (each sets `train.seed` and the model seed; the dataset stays `--seed`).
     #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
     seeds: Vec<u64>,
-    /// Scenes of the generated dataset (70/10/20 train/val/test by scene id).
-    #[arg(long, default_value_t = 80)]
-    scenes: usize,
-    /// Tasks per scene.
-    #[arg(long, default_value_t = 4)]
-    tasks_per_scene: usize,
-    /// Training trajectories prepared into samples (the first N of the train split; 0: all).
-    #[arg(long, default_value_t = 112, value_parser = super::flags::count0)]
-    train_trajectories: usize,
-    /// Dataset seed (also the decoding and bootstrap seed).
-    #[arg(long, default_value_t = 7)]
-    seed: u64,
-    /// House preset of the generated dataset: small, arena, studio or default.
-    #[arg(long, default_value = "arena")]
-    preset: String,
+    #[command(flatten)]
+    data: super::quickstart::DataArgs,
     /// Training iterations of a four-mode variant: the budget every variant gets (see
     /// `--budget`); the quickstart's 2000 by default.
     #[arg(long, default_value_t = 2000, value_parser = super::flags::steps)]
@@ -508,15 +495,9 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     var_k.sort_unstable();
     var_k.dedup();
     let (variants, tables) = plan(&args.tables, &var_k);
-    let data_plan = DataPlan {
-        scenes: args.scenes,
-        tasks_per_scene: args.tasks_per_scene,
-        seed: args.seed,
-        preset: args.preset.parse().context("--preset")?,
-        vqvae: &vqvae_encoder(args.vqvae.as_deref())?,
-        train_trajectories: (args.train_trajectories > 0).then_some(args.train_trajectories),
-    };
-    let options = policy_options(args.temperature, args.stop_bias, args.seed)?;
+    let vqvae = vqvae_encoder(args.vqvae.as_deref())?;
+    let data_plan = args.data.plan(&vqvae)?;
+    let options = policy_options(args.temperature, args.stop_bias, args.data.seed)?;
     let base = base_adapter(&args.base)?;
     let store_of = |v: &Variant| match v.var_k {
         None => args.out.join("samples"),
@@ -580,7 +561,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             results: &res,
             summary: &summary,
         };
-        let e = ensure_eval(&data, &episodes, name, &policy, args.seed, at, &|| {
+        let e = ensure_eval(&data, &episodes, name, &policy, args.data.seed, at, &|| {
             say(format!(
                 "evaluating {name} on {} test episodes",
                 episodes.len()
@@ -648,7 +629,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
                     &episodes[..n],
                     "fantasyvln",
                     &policy,
-                    args.seed,
+                    args.data.seed,
                     at,
                     &|| say(what.clone()),
                 )?;
@@ -739,7 +720,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
                         .unwrap_or_default()
                 })
                 .collect();
-            let (pooled, pooled_ci) = pooled_isr(&counts, args.seed);
+            let (pooled, pooled_ci) = pooled_isr(&counts, args.data.seed);
             row["ISR_pooled"] = json!(pooled);
             row["ISR_pooled_ci"] = json!(pooled_ci);
             row["interval"] = row["ISR"]["t95"].clone();
@@ -773,11 +754,11 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         "settings": {
             "tables": tables.iter().map(|t| t.id.clone()).collect::<Vec<_>>(),
             "seeds": seeds,
-            "dataset_seed": args.seed,
-            "preset": args.preset,
-            "scenes": args.scenes,
-            "tasks_per_scene": args.tasks_per_scene,
-            "train_trajectories": args.train_trajectories,
+            "dataset_seed": args.data.seed,
+            "preset": args.data.preset,
+            "scenes": args.data.scenes,
+            "tasks_per_scene": args.data.tasks_per_scene,
+            "train_trajectories": args.data.train_trajectories,
             "steps": args.steps,
             "budget": args.budget.name(),
             "cot_every": args.cot_every,
@@ -853,14 +834,14 @@ fn header(
          `pooled` is the ISR of every seed's episodes together with its 95% bootstrap over those episodes \
          (the test split's spread only). An ordering holds when the intervals are disjoint.\n\n\
          Baselines on the {n_full} test episodes:\n\n```\n{baselines}```\n{}",
-        args.scenes,
-        args.tasks_per_scene,
-        args.preset,
-        args.seed,
-        if args.train_trajectories == 0 {
+        args.data.scenes,
+        args.data.tasks_per_scene,
+        args.data.preset,
+        args.data.seed,
+        if args.data.train_trajectories == 0 {
             "all".to_string()
         } else {
-            args.train_trajectories.to_string()
+            args.data.train_trajectories.to_string()
         },
         seeds,
         if n_cot < n_full {

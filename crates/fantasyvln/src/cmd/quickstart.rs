@@ -73,25 +73,8 @@ pub struct Args {
     /// Print one JSON object (`agents`, `train`) instead of the table.
     #[arg(long)]
     json: bool,
-    /// Scenes of the generated dataset (70/10/20 train/val/test by scene id: 80 scenes x 4
-    /// tasks give 64 test episodes).
-    #[arg(long, default_value_t = 80)]
-    scenes: usize,
-    /// Tasks per scene.
-    #[arg(long, default_value_t = 4)]
-    tasks_per_scene: usize,
-    /// Training trajectories prepared into samples (the first N of the train split; 0: all).
-    /// Preparation (rendering, VAR-encoding the future views) costs about as much per
-    /// trajectory as training on it, so the default keeps it to a few minutes.
-    #[arg(long, default_value_t = 112)]
-    train_trajectories: usize,
-    /// Dataset seed.
-    #[arg(long, default_value_t = 7)]
-    seed: u64,
-    /// House preset of the generated dataset: small (3-5 rooms), arena (one room, six distinct
-    /// pieces of furniture), studio (3 rooms, large targets) or default.
-    #[arg(long, default_value = "arena")]
-    preset: String,
+    #[command(flatten)]
+    data: DataArgs,
     /// Training iterations (2000: chosen on a validation dataset, where 1000 left the stop
     /// decision unlearnt; docs/EXPERIMENTS.md).
     #[arg(long, default_value_t = 2000, value_parser = super::flags::steps)]
@@ -140,15 +123,9 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     };
 
     // 1-2. Dataset and samples (every setting checked before anything is written).
-    let plan = DataPlan {
-        scenes: args.scenes,
-        tasks_per_scene: args.tasks_per_scene,
-        seed: args.seed,
-        preset: args.preset.parse().context("--preset")?,
-        vqvae: &vqvae_encoder(args.vqvae.as_deref())?,
-        train_trajectories: (args.train_trajectories > 0).then_some(args.train_trajectories),
-    };
-    let options = policy_options(args.temperature, args.stop_bias, args.seed)?;
+    let vqvae = vqvae_encoder(args.vqvae.as_deref())?;
+    let plan = args.data.plan(&vqvae)?;
+    let options = policy_options(args.temperature, args.stop_bias, args.data.seed)?;
     let samples = args.out.join("samples");
     let mut cfg = quickstart_config(
         &samples,
@@ -200,7 +177,15 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             episodes.len()
         ));
         let out = args.out.join(format!("results_{name}.jsonl"));
-        let e = eval_agent(&data, &episodes, name, &policy, args.seed, &out, !args.json)?;
+        let e = eval_agent(
+            &data,
+            &episodes,
+            name,
+            &policy,
+            args.data.seed,
+            &out,
+            !args.json,
+        )?;
         results.push(out);
         table.push((name, e.metrics, e.aps));
         agents.insert(name.to_string(), e.to_json()?);
@@ -251,6 +236,45 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     };
     super::report::report_at_end(&args.out, &files, "fantasyvln quickstart", args.json)?;
     Ok(0)
+}
+
+/// The generated dataset and its preparation: the quickstart's and the ablation's flags.
+#[derive(clap::Args, Debug, Clone)]
+pub struct DataArgs {
+    /// Scenes of the generated dataset (70/10/20 train/val/test by scene id: 80 scenes x 4
+    /// tasks give 64 test episodes).
+    #[arg(long, default_value_t = 80, value_parser = super::flags::steps)]
+    pub scenes: usize,
+    /// Tasks per scene.
+    #[arg(long, default_value_t = 4, value_parser = super::flags::steps)]
+    pub tasks_per_scene: usize,
+    /// Training trajectories prepared into samples (the first N of the train split; 0: all).
+    /// Preparation (rendering, VAR-encoding the future views) costs about as much per
+    /// trajectory as training on it, so the default keeps it to a few minutes.
+    #[arg(long, default_value_t = 112, value_parser = super::flags::count0)]
+    pub train_trajectories: usize,
+    /// Dataset seed (also the decoding and bootstrap seed).
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+    /// House preset of the generated dataset: small (3-5 rooms), arena (one room, six distinct
+    /// pieces of furniture), studio (3 rooms, large targets) or default.
+    #[arg(long, default_value = "arena")]
+    pub preset: String,
+}
+
+impl DataArgs {
+    /// The plan these flags describe, with the V-CoT tokenizer `vqvae` (checked before
+    /// anything is written).
+    pub fn plan<'a>(&self, vqvae: &'a umcot::vcot::VqVaeEncoder) -> anyhow::Result<DataPlan<'a>> {
+        Ok(DataPlan {
+            scenes: self.scenes,
+            tasks_per_scene: self.tasks_per_scene,
+            seed: self.seed,
+            preset: self.preset.parse().context("--preset")?,
+            vqvae,
+            train_trajectories: (self.train_trajectories > 0).then_some(self.train_trajectories),
+        })
+    }
 }
 
 /// What the quickstart and the ablation generate and prepare.
