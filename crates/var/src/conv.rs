@@ -2,13 +2,12 @@
 //!
 //! candle 0.11's CPU `conv2d` is a direct loop nest (no im2col), which made VQ-VAE encoding 3x
 //! slower than PyTorch. Inference (no gradient tracked through the weights or the input) on a
-//! CPU f32 tensor unrolls the input patches into a `[N, C * K * K, OH * OW]` matrix (one row
-//! per kernel tap) and multiplies the weights with it, which gives NCHW directly; everything else (training the domain
+//! CPU f32 tensor unrolls each image's patches into a `[C * K * K, OH * OW]` matrix (one row
+//! per kernel tap) and multiplies the weights with it straight into the NCHW output; everything else (training the domain
 //! tokenizer, other devices) keeps candle's op, which has a backward.
 
-use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
 use rayon::prelude::*;
-use std::mem::MaybeUninit;
 
 /// A convolution with its stride and padding (state-dict keys `weight`, `bias`).
 #[derive(Clone, Debug)]
@@ -54,29 +53,26 @@ impl Conv2d {
         }
         let oh = (h + 2 * p - k) / s + 1;
         let ow = (wd + 2 * p - k) / s + 1;
-        let w2 = w.reshape((oc, c * k * k))?;
-        // [OC, CKK] x [N, CKK, OH*OW] -> [N, OC, OH*OW]: the output is NCHW as it comes out of
-        // the product, so nothing is transposed or copied afterwards.
-        let y = if k == 1 && s == 1 && p == 0 {
-            // A 1x1 convolution is a product over channels of the input as it lies.
-            let y = w2.broadcast_matmul(&x.contiguous()?.flatten_from(2)?)?;
-            match self.inner.bias() {
-                Some(b) => y.broadcast_add(&b.reshape((oc, 1))?)?,
-                None => y,
-            }
-        } else {
-            // The bias rides along as a last column of the weights against a row of ones.
-            let bias = self.inner.bias().is_some();
-            let w2 = match self.inner.bias() {
-                Some(b) => Tensor::cat(&[&w2, &b.reshape((oc, 1))?], 1)?,
-                None => w2,
-            };
-            let cols = x
-                .contiguous()?
-                .apply_op1_no_bwd(&Im2Col { k, s, p, bias })?;
-            w2.broadcast_matmul(&cols)?
+        let op = ConvOp {
+            geom: Geometry {
+                c,
+                h,
+                w: wd,
+                k,
+                s,
+                p,
+                oh,
+                ow,
+            },
+            oc,
+            bias: match self.inner.bias() {
+                Some(b) => Some(b.to_vec1()?),
+                None => None,
+            },
         };
-        y.reshape((n, oc, oh, ow))
+        x.contiguous()?
+            .apply_op2_no_bwd(&w.contiguous()?, &op)?
+            .reshape((n, oc, oh, ow))
     }
 }
 
@@ -102,81 +98,138 @@ pub(crate) fn contiguous_f32<'a>(st: &'a CpuStorage, l: &Layout, what: &str) -> 
     Ok(&v[a..b])
 }
 
-/// `[N, C, H, W]` -> `[N, C * K * K (+ 1), OH * OW]`: row `(c, ky, kx)` (the weights' order)
-/// holds that tap of every output position, zeros where it hangs over the padded border; with
-/// `bias` a last row of ones. Rows are filled a run of output columns at a time, so a stride-1
-/// kernel copies whole image rows instead of `K` values per position.
+/// The shape of one image's convolution.
 #[derive(Debug, Clone, Copy)]
-struct Im2Col {
+struct Geometry {
+    c: usize,
+    h: usize,
+    w: usize,
     k: usize,
     s: usize,
     p: usize,
-    bias: bool,
+    oh: usize,
+    ow: usize,
 }
 
-impl CustomOp1 for Im2Col {
-    fn name(&self) -> &'static str {
-        "im2col"
+impl Geometry {
+    /// A 1x1 convolution without stride or padding reads its input as the columns.
+    fn is_pointwise(&self) -> bool {
+        self.k == 1 && self.s == 1 && self.p == 0
     }
 
-    fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(st, l, "im2col")?;
-        let [n, c, h, w] = <[usize; 4]>::try_from(l.dims())
-            .map_err(|_| candle_core::Error::Msg("im2col: expected rank 4".into()))?;
-        let (k, s, p) = (self.k, self.s, self.p);
-        let oh = (h + 2 * p - k) / s + 1;
-        let ow = (w + 2 * p - k) / s + 1;
+    /// One image `[C, H, W]` -> `cols` `[C * K * K, OH * OW]`: row `(c, ky, kx)` (the weights'
+    /// order) holds that tap of every output position, zeros where it hangs over the padded
+    /// border. Rows are filled a run of output columns at a time, so a stride-1 kernel copies
+    /// whole image rows instead of `K` values per position; every element is written.
+    fn im2col(&self, x: &[f32], cols: &mut [f32]) {
+        let Geometry {
+            h,
+            w,
+            k,
+            s,
+            p,
+            oh,
+            ow,
+            ..
+        } = *self;
         let plane = oh * ow;
-        let rows = c * k * k + usize::from(self.bias);
-        // Every element is written below (copied, or zero where the tap is over the border),
-        // so the buffer is not cleared first: at 64 px that memset cost a third of the copy.
-        let mut out: Vec<f32> = Vec::with_capacity(n * rows * plane);
-        // One task per (image, row): a row is one tap (ci, ky, kx) over all output positions.
-        out.spare_capacity_mut()[..n * rows * plane]
-            .par_chunks_mut(plane)
-            .enumerate()
-            .for_each(|(nr, dst)| {
-                // SAFETY: f32 has no invalid bit patterns; each element is written before the
-                // buffer is read (every branch below fills the whole row).
-                let dst: &mut [f32] =
-                    unsafe { &mut *(dst as *mut [MaybeUninit<f32>] as *mut [f32]) };
-                let (img, r) = (nr / rows, nr % rows);
-                if r == c * k * k {
-                    dst.fill(1.0);
-                    return;
+        cols.par_chunks_mut(plane).enumerate().for_each(|(r, dst)| {
+            let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
+            let src = &x[ci * h * w..][..h * w];
+            // Output columns whose input column `ox * s + kx - p` is inside the image.
+            let ox_lo = p.saturating_sub(kx).div_ceil(s);
+            let ox_hi = ((w + p).saturating_sub(kx)).div_ceil(s).min(ow);
+            if ox_lo >= ox_hi {
+                dst.fill(0.0);
+                return;
+            }
+            for oy in 0..oh {
+                let d = &mut dst[oy * ow..(oy + 1) * ow];
+                let iy = (oy * s + ky) as isize - p as isize;
+                if iy < 0 || iy >= h as isize {
+                    d.fill(0.0);
+                    continue;
                 }
-                let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
-                let src = &x[(img * c + ci) * h * w..][..h * w];
-                // Output columns whose input column `ox * s + kx - p` is inside the image.
-                let ox_lo = p.saturating_sub(kx).div_ceil(s);
-                let ox_hi = ((w + p).saturating_sub(kx)).div_ceil(s).min(ow);
-                if ox_lo >= ox_hi {
-                    dst.fill(0.0);
-                    return;
-                }
-                for oy in 0..oh {
-                    let d = &mut dst[oy * ow..(oy + 1) * ow];
-                    let iy = (oy * s + ky) as isize - p as isize;
-                    if iy < 0 || iy >= h as isize {
-                        d.fill(0.0);
-                        continue;
-                    }
-                    d[..ox_lo].fill(0.0);
-                    d[ox_hi..].fill(0.0);
-                    let line = &src[iy as usize * w..][..w];
-                    let x0 = ox_lo * s + kx - p;
-                    if s == 1 {
-                        d[ox_lo..ox_hi].copy_from_slice(&line[x0..x0 + ox_hi - ox_lo]);
-                    } else {
-                        for (j, o) in d[ox_lo..ox_hi].iter_mut().enumerate() {
-                            *o = line[x0 + j * s];
-                        }
+                d[..ox_lo].fill(0.0);
+                d[ox_hi..].fill(0.0);
+                let line = &src[iy as usize * w..][..w];
+                let x0 = ox_lo * s + kx - p;
+                if s == 1 {
+                    d[ox_lo..ox_hi].copy_from_slice(&line[x0..x0 + ox_hi - ox_lo]);
+                } else {
+                    for (j, o) in d[ox_lo..ox_hi].iter_mut().enumerate() {
+                        *o = line[x0 + j * s];
                     }
                 }
-            });
-        // SAFETY: the loop above wrote all `n * rows * plane` elements.
-        unsafe { out.set_len(n * rows * plane) };
-        Ok((CpuStorage::F32(out), Shape::from((n, rows, plane))))
+            }
+        });
+    }
+}
+
+/// The convolution of `x` `[N, C, H, W]` with weights `[OC, C, K, K]`: per image the columns
+/// (into one scratch buffer reused across the batch), then `out[OC, P] = bias + W · cols`
+/// written straight into the NCHW output (the transposed orientation, positions as the
+/// product's rows, measured no faster).
+struct ConvOp {
+    geom: Geometry,
+    oc: usize,
+    bias: Option<Vec<f32>>,
+}
+
+impl CustomOp2 for ConvOp {
+    fn name(&self) -> &'static str {
+        "conv2d-im2col"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, "conv2d")?;
+        let wt = contiguous_f32(s2, l2, "conv2d weights")?;
+        let g = self.geom;
+        let (oc, plane, taps) = (self.oc, g.oh * g.ow, g.c * g.k * g.k);
+        let n = l1.dims()[0];
+        if x.len() != n * g.c * g.h * g.w || wt.len() != oc * taps {
+            candle_core::bail!("conv2d: input or weights do not match the geometry");
+        }
+        let mut out = vec![0f32; n * oc * plane];
+        let mut scratch = if g.is_pointwise() {
+            Vec::new()
+        } else {
+            vec![0f32; taps * plane]
+        };
+        for (img, y) in out.chunks_mut(oc * plane).enumerate() {
+            let xi = &x[img * g.c * g.h * g.w..][..g.c * g.h * g.w];
+            let cols: &[f32] = if g.is_pointwise() {
+                xi
+            } else {
+                g.im2col(xi, &mut scratch);
+                &scratch
+            };
+            if let Some(b) = &self.bias {
+                for (row, &bv) in y.chunks_mut(plane).zip(b) {
+                    row.fill(bv);
+                }
+            }
+            // y (OC x P) = W (OC x taps) · cols (taps x P).
+            vecmath::matmul(
+                (oc, plane, taps),
+                y,
+                plane,
+                self.bias.is_some(),
+                wt,
+                (taps, 1),
+                cols,
+                (plane, 1),
+                1.0,
+                true,
+            );
+        }
+        Ok((CpuStorage::F32(out), Shape::from((n, oc, plane))))
     }
 }
 

@@ -1,6 +1,7 @@
 //! Vectorised f32 math over slices, shared by the model's fused ops and the VAR tokenizer's
 //! kernels: a branch-free `exp` (Cephes' polynomial), SiLU, sums and maxima over 16 lanes,
-//! compiled for AVX-512F or AVX2 where the CPU has them. The same bits on every x86-64 CPU: the
+//! compiled for AVX-512F or AVX2 where the CPU has them, and a strided matrix product (the
+//! `gemm` crate on slices). The same bits on every x86-64 CPU: the
 //! order of the additions is the code's and no fused multiply-adds are formed.
 
 /// Below this, `exp` returns 0 (`e^x` underflows f32).
@@ -182,6 +183,104 @@ pub fn silu_in_place(xs: &mut [f32]) {
     dispatch!(silu_body, (xs: &mut [f32]) -> ())
 }
 
+/// `dst (m x n) = [dst +] beta * lhs (m x k) · rhs (k x n)` on row-major-or-transposed views:
+/// element `(i, j)` of a matrix `x` with strides `(rs, cs)` is `x[i * rs + j * cs]`. `parallel`
+/// lets gemm use rayon's threads (for the large products of a layer; tile-level callers that
+/// parallelise themselves pass `false`).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: &[f32],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[f32],
+    (rhs_rs, rhs_cs): (usize, usize),
+    beta: f32,
+    parallel: bool,
+) {
+    matmul_strided(
+        (m, n, k),
+        dst,
+        (dst_rs, 1),
+        accumulate,
+        lhs,
+        (lhs_rs, lhs_cs),
+        rhs,
+        (rhs_rs, rhs_cs),
+        beta,
+        parallel,
+    )
+}
+
+/// [`matmul`] with a destination of any strides `(rs, cs)` too (a transposed output, written
+/// in place).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_strided(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    (dst_rs, dst_cs): (usize, usize),
+    accumulate: bool,
+    lhs: &[f32],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[f32],
+    (rhs_rs, rhs_cs): (usize, usize),
+    beta: f32,
+    parallel: bool,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let last = |rs: usize, cs: usize, r: usize, c: usize| (r - 1) * rs + (c - 1) * cs;
+    if k == 0 {
+        if !accumulate {
+            for i in 0..m {
+                for j in 0..n {
+                    dst[i * dst_rs + j * dst_cs] = 0.0;
+                }
+            }
+        }
+        return;
+    }
+    // The views must lie inside their slices: this keeps the unchecked kernel below sound.
+    assert!(last(dst_rs, dst_cs, m, n) < dst.len());
+    assert!(last(lhs_rs, lhs_cs, m, k) < lhs.len());
+    assert!(last(rhs_rs, rhs_cs, k, n) < rhs.len());
+    let threads = rayon::current_num_threads();
+    // Below about 2^18 multiply-adds a product is done before the threads would have started.
+    let parallelism = if parallel && threads > 1 && m * n * k >= 1 << 18 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: every index the kernel touches is inside the slices (checked above), and `dst`
+    // is borrowed mutably and does not alias the inputs.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            dst_cs as isize,
+            dst_rs as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            1.0,
+            beta,
+            false,
+            false,
+            false,
+            parallelism,
+        )
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -252,6 +351,36 @@ mod tests {
                     (g as f64 - w).abs() <= 1e-6 * w.abs().max(1.0),
                     "silu({x}) = {g}, want {w}"
                 );
+            }
+        }
+    }
+
+    /// The strided product against a naive triple loop, with transposed operands, `beta` and
+    /// accumulation.
+    #[test]
+    fn matmul_matches_a_naive_product() {
+        let (m, n, k) = (5, 7, 3);
+        let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.71).cos()).collect();
+        // lhs row-major (k, 1); rhs given transposed: element (c, j) at b[j * k + c].
+        let mut dst = vec![1f32; m * n];
+        matmul(
+            (m, n, k),
+            &mut dst,
+            n,
+            true,
+            &a,
+            (k, 1),
+            &b,
+            (1, k),
+            0.5,
+            true,
+        );
+        for i in 0..m {
+            for j in 0..n {
+                let want: f32 =
+                    1.0 + 0.5 * (0..k).map(|c| a[i * k + c] * b[j * k + c]).sum::<f32>();
+                assert!((dst[i * n + j] - want).abs() < 1e-5);
             }
         }
     }
