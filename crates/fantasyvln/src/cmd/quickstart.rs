@@ -1,8 +1,8 @@
 //! `fantasyvln quickstart`: the whole pipeline on the embedded simulator in one command —
-//! generate an arena dataset (80 one-room houses x 4 tasks), prepare UM-CoT samples of 112 of
+//! generate an arena dataset (160 one-room houses x 4 tasks), prepare UM-CoT samples of 112 of
 //! its training trajectories (template annotator, the shipped domain VAR tokenizer), train the
 //! `tiny` preset with cross-mode alignment (the CoT branches on every 4th iteration), and
-//! evaluate `random`, `forward`, `oracle` and the trained policy on the 64 test episodes, each
+//! evaluate `random`, `forward`, `oracle` and the trained policy on the 128 test episodes, each
 //! ISR with its 95% bootstrap interval over episodes.
 
 use std::collections::BTreeMap;
@@ -241,9 +241,11 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
 /// The generated dataset and its preparation: the quickstart's and the ablation's flags.
 #[derive(clap::Args, Debug, Clone)]
 pub struct DataArgs {
-    /// Scenes of the generated dataset (70/10/20 train/val/test by scene id: 80 scenes x 4
-    /// tasks give 64 test episodes).
-    #[arg(long, default_value_t = 80, value_parser = super::flags::steps)]
+    /// Scenes of the generated dataset (70/10/20 train/val/test by scene id: 160 scenes x 4
+    /// tasks give 128 test episodes, so that one subtask is about a third of an ISR point and
+    /// the verdict does not hinge on a few houses; only the first `--train-trajectories` of the
+    /// train split are prepared, so more scenes cost generation and evaluation time only).
+    #[arg(long, default_value_t = 160, value_parser = super::flags::steps)]
     pub scenes: usize,
     /// Tasks per scene.
     #[arg(long, default_value_t = 4, value_parser = super::flags::steps)]
