@@ -98,6 +98,11 @@ pub(crate) fn contiguous_f32<'a>(st: &'a CpuStorage, l: &Layout, what: &str) -> 
     Ok(&v[a..b])
 }
 
+/// Column buffers (f32 elements, all images together) up to which a batch's images are
+/// convolved side by side: 128 MB. Larger layers (the official width's 256-pixel levels: 377 MB
+/// of columns per image) go one image at a time with a threaded product.
+const SCRATCH_BUDGET: usize = 32 << 20;
+
 /// The shape of one image's convolution.
 #[derive(Debug, Clone, Copy)]
 struct Geometry {
@@ -167,7 +172,8 @@ impl Geometry {
 }
 
 /// The convolution of `x` `[N, C, H, W]` with weights `[OC, C, K, K]`: per image the columns
-/// (into one scratch buffer reused across the batch), then `out[OC, P] = bias + W · cols`
+/// (into a scratch buffer reused across images; the images of a batch side by side on the
+/// threads when their columns fit [`SCRATCH_BUDGET`]), then `out[OC, P] = bias + W · cols`
 /// written straight into the NCHW output (the transposed orientation, positions as the
 /// product's rows, measured no faster).
 struct ConvOp {
@@ -196,26 +202,21 @@ impl CustomOp2 for ConvOp {
         if x.len() != n * g.c * g.h * g.w || wt.len() != oc * taps {
             candle_core::bail!("conv2d: input or weights do not match the geometry");
         }
-        let mut out = vec![0f32; n * oc * plane];
-        let mut scratch = if g.is_pointwise() {
-            Vec::new()
-        } else {
-            vec![0f32; taps * plane]
-        };
-        for (img, y) in out.chunks_mut(oc * plane).enumerate() {
-            let xi = &x[img * g.c * g.h * g.w..][..g.c * g.h * g.w];
+        let image = g.c * g.h * g.w;
+        let scratch_len = if g.is_pointwise() { 0 } else { taps * plane };
+        // One image: its columns, the bias, `y (OC x P) = W (OC x taps) · cols (taps x P)`.
+        let one = |xi: &[f32], y: &mut [f32], scratch: &mut [f32], parallel: bool| {
             let cols: &[f32] = if g.is_pointwise() {
                 xi
             } else {
-                g.im2col(xi, &mut scratch);
-                &scratch
+                g.im2col(xi, scratch);
+                scratch
             };
             if let Some(b) = &self.bias {
                 for (row, &bv) in y.chunks_mut(plane).zip(b) {
                     row.fill(bv);
                 }
             }
-            // y (OC x P) = W (OC x taps) · cols (taps x P).
             vecmath::matmul(
                 (oc, plane, taps),
                 y,
@@ -226,8 +227,25 @@ impl CustomOp2 for ConvOp {
                 cols,
                 (plane, 1),
                 1.0,
-                true,
+                parallel,
             );
+        };
+        let mut out = vec![0f32; n * oc * plane];
+        let threads = rayon::current_num_threads();
+        if threads > 1 && n >= threads && scratch_len * n <= SCRATCH_BUDGET {
+            // Images side by side (a serial product each): small layers split into threads
+            // poorly, whole images do not.
+            out.par_chunks_mut(oc * plane)
+                .zip(x.par_chunks(image))
+                .for_each_init(
+                    || vec![0f32; scratch_len],
+                    |scratch, (y, xi)| one(xi, y, scratch, false),
+                );
+        } else {
+            let mut scratch = vec![0f32; scratch_len];
+            for (y, xi) in out.chunks_mut(oc * plane).zip(x.chunks(image)) {
+                one(xi, y, &mut scratch, true);
+            }
         }
         Ok((CpuStorage::F32(out), Shape::from((n, oc, plane))))
     }
@@ -303,6 +321,22 @@ mod tests {
                 .to_scalar::<f32>()?;
             assert!(d < 1e-4, "k{k} s{s} p{p} bias {bias}: differs by {d}");
         }
+        Ok(())
+    }
+
+    /// The batch's images side by side on two threads give what one thread gives, bit for bit.
+    #[test]
+    fn images_side_by_side_match_one_at_a_time() -> Result<()> {
+        let c = conv(3, 1, 1, 4, 6);
+        let x = uniform((4, 4, 9, 7), 5)?;
+        let run = |threads: usize| -> Result<Vec<f32>> {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+            pool.install(|| c.forward(&x)?.flatten_all()?.to_vec1::<f32>())
+        };
+        assert_eq!(run(1)?, run(2)?);
         Ok(())
     }
 

@@ -200,35 +200,8 @@ pub fn matmul(
     beta: f32,
     parallel: bool,
 ) {
-    matmul_strided(
-        (m, n, k),
-        dst,
-        (dst_rs, 1),
-        accumulate,
-        lhs,
-        (lhs_rs, lhs_cs),
-        rhs,
-        (rhs_rs, rhs_cs),
-        beta,
-        parallel,
-    )
-}
-
-/// [`matmul`] with a destination of any strides `(rs, cs)` too (a transposed output, written
-/// in place).
-#[allow(clippy::too_many_arguments)]
-pub fn matmul_strided(
-    (m, n, k): (usize, usize, usize),
-    dst: &mut [f32],
-    (dst_rs, dst_cs): (usize, usize),
-    accumulate: bool,
-    lhs: &[f32],
-    (lhs_rs, lhs_cs): (usize, usize),
-    rhs: &[f32],
-    (rhs_rs, rhs_cs): (usize, usize),
-    beta: f32,
-    parallel: bool,
-) {
+    // Rows of the destination are contiguous.
+    let dst_cs = 1;
     if m == 0 || n == 0 {
         return;
     }
