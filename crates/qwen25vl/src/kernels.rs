@@ -52,4 +52,4 @@ pub(crate) fn with_f32s<const N: usize, R>(
     Ok(f(slices))
 }
 
-pub use vecmath::{exp_in_place, exp_shifted, exp_shifted_sum, max, sum};
+pub(crate) use vecmath::{exp_in_place, exp_shifted, exp_shifted_sum, max, sum};

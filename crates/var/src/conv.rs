@@ -1,10 +1,10 @@
-//! 2-D convolution that runs inference on the CPU as im2col + one gemm per image batch.
+//! 2-D convolution that runs inference on the CPU as im2col + one gemm per image.
 //!
 //! candle 0.11's CPU `conv2d` is a direct loop nest (no im2col), which made VQ-VAE encoding 3x
 //! slower than PyTorch. Inference (no gradient tracked through the weights or the input) on a
 //! CPU f32 tensor unrolls each image's patches into a `[C * K * K, OH * OW]` matrix (one row
-//! per kernel tap) and multiplies the weights with it straight into the NCHW output; everything else (training the domain
-//! tokenizer, other devices) keeps candle's op, which has a backward.
+//! per kernel tap) and multiplies the weights with it straight into the NCHW output; everything
+//! else (training the domain tokenizer, other devices) keeps candle's op, which has a backward.
 
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
 use rayon::prelude::*;

@@ -15,10 +15,6 @@ const EPS: f64 = 1e-6;
 /// Elements per partial sum of the statistics.
 const BLOCK: usize = 256;
 
-fn blocks(xs: &[f32]) -> std::slice::Chunks<'_, f32> {
-    xs.chunks(BLOCK)
-}
-
 /// GroupNorm with the reference's 32 groups and eps (state-dict keys `weight`, `bias`).
 #[derive(Clone, Debug)]
 pub struct Normalize {
@@ -107,10 +103,15 @@ impl CustomOp1 for GroupNormOp {
                 let g = ng % GROUPS;
                 // Lane sums in f32 over blocks, the blocks added in f64: two passes, as the
                 // composed op (mean first, then the mean square of the deviations).
-                let mean = blocks(src).map(|b| vecmath::sum(b) as f64).sum::<f64>() / len as f64;
+                let mean = src
+                    .chunks(BLOCK)
+                    .map(|b| vecmath::sum(b) as f64)
+                    .sum::<f64>()
+                    / len as f64;
                 let mean = mean as f32;
                 let mut dev = [0f32; BLOCK];
-                let var = blocks(src)
+                let var = src
+                    .chunks(BLOCK)
                     .map(|b| {
                         let d = &mut dev[..b.len()];
                         for (d, &v) in d.iter_mut().zip(b) {
@@ -162,16 +163,14 @@ mod tests {
             .enumerate()
         {
             let c = shape[1];
+            let (weight, bias) = (
+                uniform(&[c], 10 + i as u64, 1.0, 1.0),
+                uniform(&[c], 20 + i as u64, 0.5, 0.0),
+            );
             let norm = Normalize {
-                inner: GroupNorm::new(
-                    uniform(&[c], 10 + i as u64, 1.0, 1.0),
-                    uniform(&[c], 20 + i as u64, 0.5, 0.0),
-                    c,
-                    GROUPS,
-                    EPS,
-                )?,
-                weight: uniform(&[c], 10 + i as u64, 1.0, 1.0),
-                bias: uniform(&[c], 20 + i as u64, 0.5, 0.0),
+                inner: GroupNorm::new(weight.clone(), bias.clone(), c, GROUPS, EPS)?,
+                weight,
+                bias,
             };
             let x = uniform(shape, i as u64, 3.0, 50.0);
             assert!(norm.fast_path(&x));

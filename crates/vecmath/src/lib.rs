@@ -200,8 +200,6 @@ pub fn matmul(
     beta: f32,
     parallel: bool,
 ) {
-    // Rows of the destination are contiguous.
-    let dst_cs = 1;
     if m == 0 || n == 0 {
         return;
     }
@@ -209,15 +207,13 @@ pub fn matmul(
     if k == 0 {
         if !accumulate {
             for i in 0..m {
-                for j in 0..n {
-                    dst[i * dst_rs + j * dst_cs] = 0.0;
-                }
+                dst[i * dst_rs..i * dst_rs + n].fill(0.0);
             }
         }
         return;
     }
     // The views must lie inside their slices: this keeps the unchecked kernel below sound.
-    assert!(last(dst_rs, dst_cs, m, n) < dst.len());
+    assert!(last(dst_rs, 1, m, n) < dst.len());
     assert!(last(lhs_rs, lhs_cs, m, k) < lhs.len());
     assert!(last(rhs_rs, rhs_cs, k, n) < rhs.len());
     let threads = rayon::current_num_threads();
@@ -235,7 +231,7 @@ pub fn matmul(
             n,
             k,
             dst.as_mut_ptr(),
-            dst_cs as isize,
+            1,
             dst_rs as isize,
             accumulate,
             lhs.as_ptr(),
