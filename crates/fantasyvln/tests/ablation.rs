@@ -12,16 +12,9 @@ use serde_json::Value;
 /// The tiny plan: 5 houses x 1 task (one test episode), 2 training trajectories, 2 iterations
 /// per run with a checkpoint after each, sampled decoding (so that seeds differ).
 fn tiny(out: &Path, extra: &[&str]) -> Vec<String> {
-    let mut a: Vec<String> = [
-        "ablation",
-        "--out",
-        out.to_str().unwrap(),
-        "--scenes",
-        "5",
-        "--tasks-per-scene",
-        "1",
-        "--train-trajectories",
-        "2",
+    let mut a: Vec<&str> = vec!["ablation", "--out", out.to_str().unwrap()];
+    a.extend(common::TINY_PLAN);
+    a.extend([
         "--steps",
         "2",
         "--cot-every",
@@ -34,12 +27,9 @@ fn tiny(out: &Path, extra: &[&str]) -> Vec<String> {
         "8",
         "--temperature",
         "1",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    a.extend(extra.iter().map(|s| s.to_string()));
-    a
+    ]);
+    a.extend(extra);
+    a.iter().map(|s| s.to_string()).collect()
 }
 
 fn run(args: &[String]) -> std::process::Output {

@@ -39,9 +39,13 @@ fn oracle_eval<'a>(data: &'a str, out: &'a str) -> Vec<&'a str> {
     common::eval_args(data, "oracle", out)
 }
 
-/// A one-scene embedded dataset with 16-px views.
-fn tiny_dataset(dir: &Path) {
-    common::gen_dataset(dir, 1, 1, 3, &["--size", "16"]);
+/// A fresh temporary folder holding a one-scene embedded dataset with 16-px views in `data`:
+/// (folder, data).
+fn tiny_dataset() -> (tempfile::TempDir, PathBuf) {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    common::gen_dataset(&data, 1, 1, 3, &["--size", "16"]);
+    (tmp, data)
 }
 
 #[test]
@@ -54,11 +58,11 @@ fn dividing_config_values_and_zero_scales_are_errors_not_panics() {
         let f = f.unwrap();
         std::fs::copy(f.path(), model.join(f.file_name())).unwrap();
     }
-    let cfg = model.join("config.json");
-    let text = std::fs::read_to_string(&cfg).unwrap();
-    let bad = text.replace("\"spatial_merge_size\": 2", "\"spatial_merge_size\": 0");
-    assert_ne!(bad, text, "the fixture config changed shape");
-    std::fs::write(&cfg, bad).unwrap();
+    common::replace_in_file(
+        &model.join("config.json"),
+        "\"spatial_merge_size\": 2",
+        "\"spatial_merge_size\": 0",
+    );
     let e = fails_cleanly(&["model", "check", "--model-dir", s(&model)]);
     assert!(
         e.contains("spatial_merge_size") && e.contains("config.json"),
@@ -80,47 +84,32 @@ fn dividing_config_values_and_zero_scales_are_errors_not_panics() {
 
 #[test]
 fn sizes_from_files_and_flags_are_bounded() {
-    let tmp = tempfile::tempdir().unwrap();
-    let data = tmp.path().join("data");
-    tiny_dataset(&data);
-    let e = fails_cleanly(&[
-        "prepare",
-        "--data",
-        s(&data),
-        "--split",
-        "all",
-        "--out",
-        s(&tmp.path().join("samples")),
-        "--image-size",
-        "100000",
-        "--vqvae",
-        "/nonexistent.pth",
-    ]);
-    assert!(e.contains("--image-size = 100000"), "{e}");
-    let e = fails_cleanly(&[
-        "sim",
-        "gen",
-        "--out",
-        s(&tmp.path().join("d2")),
-        "--size",
-        "100000",
-    ]);
-    assert!(e.contains("--size = 100000"), "{e}");
-    let e = fails_cleanly(&[
-        "sim",
-        "gen",
-        "--out",
-        s(&tmp.path().join("d3")),
-        "--scenes",
-        "1000000000000",
-    ]);
-    assert!(e.contains("--scenes = 1000000000000"), "{e}");
+    let (tmp, data) = tiny_dataset();
+    let samples = tmp.path().join("samples");
+    let mut prepare = common::prepare_args(s(&data), s(&samples));
+    prepare.extend(["--image-size", "100000", "--vqvae", "/nonexistent.pth"]);
+    let (d2, d3) = (tmp.path().join("d2"), tmp.path().join("d3"));
+    let cases: [(Vec<&str>, &str); 3] = [
+        (prepare, "--image-size = 100000"),
+        (
+            vec!["sim", "gen", "--out", s(&d2), "--size", "100000"],
+            "--size = 100000",
+        ),
+        (
+            vec!["sim", "gen", "--out", s(&d3), "--scenes", "1000000000000"],
+            "--scenes = 1000000000000",
+        ),
+    ];
+    for (args, want) in cases {
+        let e = fails_cleanly(&args);
+        assert!(e.contains(want), "{args:?}: {e}");
+    }
 
-    let params = data.join("fantasyvln_sim.json");
-    let text = std::fs::read_to_string(&params).unwrap();
-    let huge = text.replace("\"size\": 16", "\"size\": 1000000000");
-    assert_ne!(huge, text);
-    std::fs::write(&params, huge).unwrap();
+    common::replace_in_file(
+        &data.join("fantasyvln_sim.json"),
+        "\"size\": 16",
+        "\"size\": 1000000000",
+    );
     let e = fails_cleanly(&oracle_eval(s(&data), s(&tmp.path().join("r.jsonl"))));
     assert!(
         e.contains("fantasyvln_sim.json") && e.contains("1000000000"),
@@ -130,34 +119,20 @@ fn sizes_from_files_and_flags_are_bounded() {
 
 #[test]
 fn a_failing_eval_keeps_the_earlier_results_and_a_held_output_is_refused() {
-    let tmp = tempfile::tempdir().unwrap();
-    let data = tmp.path().join("data");
-    tiny_dataset(&data);
+    let (tmp, data) = tiny_dataset();
     let out = tmp.path().join("r.jsonl");
     common::run(&oracle_eval(s(&data), s(&out)));
     let before = std::fs::read(&out).unwrap();
     assert!(!before.is_empty());
-    for (dataset, extra) in [
+    for (dataset, agent, extra) in [
         (
             s(&data),
-            [
-                "--agent",
-                "fantasyvln",
-                "--checkpoint",
-                "/no/such/checkpoint",
-            ],
+            "fantasyvln",
+            ["--checkpoint", "/no/such/checkpoint"],
         ),
-        ("/no/such/dataset", ["--agent", "oracle", "--seed", "1"]),
+        ("/no/such/dataset", "oracle", ["--seed", "1"]),
     ] {
-        let mut args = vec![
-            "eval",
-            "--data",
-            dataset,
-            "--split",
-            "all",
-            "--out",
-            s(&out),
-        ];
+        let mut args = common::eval_args(dataset, agent, s(&out));
         args.extend(extra);
         fails_cleanly(&args);
         assert_eq!(
@@ -205,66 +180,26 @@ fn impossible_records_and_non_finite_settings_are_refused() {
 
 #[test]
 fn counts_steps_sides_and_reals_of_flags_are_bounded() {
-    let cases: &[(&[&str], &str)] = &[
-        (
-            &[
-                "var",
-                "recon",
-                "--vqvae",
-                "v.pth",
-                "--out",
-                "o.png",
-                "--tile",
-                "1000000000",
-                "i.png",
-            ],
-            "--tile",
-        ),
-        (
-            &[
-                "var",
-                "recon",
-                "--vqvae",
-                "v.pth",
-                "--out",
-                "o.png",
-                "--top-k",
-                "1000000000000",
-                "i.png",
-            ],
-            "--top-k",
-        ),
-        (
-            &[
-                "var", "recon", "--vqvae", "v.pth", "--out", "o.png", "--top-p", "nan", "i.png",
-            ],
-            "--top-p",
-        ),
-        (
-            &[
-                "var",
-                "train",
-                "--images",
-                "i",
-                "--out",
-                "o",
-                "--steps",
-                "1000000000000",
-            ],
-            "--steps",
-        ),
-        (
-            &[
-                "var",
-                "train",
-                "--images",
-                "i",
-                "--out",
-                "o",
-                "--max-minutes=-1",
-            ],
-            "--max-minutes",
-        ),
+    // `var recon` with one flag out of range: (the arguments, the flag).
+    let recon = |flag, value| {
+        let args = vec![
+            "var", "recon", "--vqvae", "v.pth", "--out", "o.png", flag, value, "i.png",
+        ];
+        (args, flag)
+    };
+    // `var train` with `bad` flags, out of range for `flag`.
+    let var_train = |bad: &[&'static str], flag| {
+        let args = [&["var", "train", "--images", "i", "--out", "o"][..], bad].concat();
+        (args, flag)
+    };
+    let mut cases: Vec<(Vec<&str>, &str)> = vec![
+        recon("--tile", "1000000000"),
+        recon("--top-k", "1000000000000"),
+        recon("--top-p", "nan"),
+        var_train(&["--steps", "1000000000000"], "--steps"),
+        var_train(&["--max-minutes=-1"], "--max-minutes"),
+    ];
+    let others: &[(&[&str], &str)] = &[
         (
             &[
                 "var",
@@ -289,7 +224,8 @@ fn counts_steps_sides_and_reals_of_flags_are_bounded() {
             "--steps",
         ),
     ];
-    for (args, flag) in cases {
+    cases.extend(others.iter().map(|(args, flag)| (args.to_vec(), *flag)));
+    for (args, flag) in &cases {
         let e = fails_cleanly(args);
         assert!(
             e.contains(flag) && e.contains("out of range"),
@@ -305,27 +241,15 @@ fn counts_steps_sides_and_reals_of_flags_are_bounded() {
 
 #[test]
 fn every_long_job_refuses_an_output_in_use_naming_the_holder() {
-    let tmp = tempfile::tempdir().unwrap();
-    let data = tmp.path().join("data");
-    tiny_dataset(&data);
+    let (tmp, data) = tiny_dataset();
     let held = tmp.path().join("held");
     let _lock = durable::OutputLock::dir(&held, "test").unwrap();
     let pid = std::process::id().to_string();
     let vqvae = fixtures().join("var/vqvae.pth");
+    let mut prepare = common::prepare_args(s(&data), s(&held));
+    prepare.extend(["--vqvae", s(&vqvae), "--var-schedule", "1,2,3,4"]);
     let jobs: [&[&str]; 3] = [
-        &[
-            "prepare",
-            "--data",
-            s(&data),
-            "--split",
-            "all",
-            "--out",
-            s(&held),
-            "--vqvae",
-            s(&vqvae),
-            "--var-schedule",
-            "1,2,3,4",
-        ],
+        &prepare,
         &["pretrain", "--out", s(&held), "--steps", "1"],
         &[
             "ablation",

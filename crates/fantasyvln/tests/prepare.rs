@@ -36,6 +36,32 @@ fn vqvae() -> PathBuf {
     p
 }
 
+/// The VAR flags of the fast runs: the VQ-VAE at `vq`, 32-px images, the [`FAST`] schedule.
+fn fast_var(vq: &Path) -> [&str; 6] {
+    [
+        "--vqvae",
+        s(vq),
+        "--image-size",
+        "32",
+        "--var-schedule",
+        FAST,
+    ]
+}
+
+/// `prepare export` of the store `samples` into `to`, only the given `modes`, asserting success.
+fn export_modes(samples: &Path, to: &Path, modes: &str) {
+    run(&[
+        "prepare",
+        "export",
+        "--samples",
+        s(samples),
+        "--out",
+        s(to),
+        "--modes",
+        modes,
+    ]);
+}
+
 fn gen(dir: &Path, scenes: u32, tasks: u32, seed: u64) {
     common::gen_dataset(
         dir,
@@ -46,29 +72,24 @@ fn gen(dir: &Path, scenes: u32, tasks: u32, seed: u64) {
     );
 }
 
-#[test]
-fn prepare_export_stats_and_bench() {
+/// A fresh temporary folder holding a generated dataset `data` ([`gen`] of `scenes` x `tasks`
+/// from `seed`) and the path of a sample store `samples` yet to write: (folder, data, store).
+fn dataset_and_store(scenes: u32, tasks: u32, seed: u64) -> (tempfile::TempDir, PathBuf, PathBuf) {
     let d = tempfile::tempdir().unwrap();
     let data = d.path().join("data");
-    gen(&data, 1, 2, 4);
+    gen(&data, scenes, tasks, seed);
     let out = d.path().join("samples");
-    let o = run(&[
-        "prepare",
-        "--data",
-        s(&data),
-        "--split",
-        "all",
-        "--out",
-        s(&out),
-        "--annotator",
-        "template",
-        "--vqvae",
-        s(&vqvae()),
-        "--image-size",
-        "32",
-        "--var-schedule",
-        FAST,
-    ]);
+    (d, data, out)
+}
+
+#[test]
+fn prepare_export_stats_and_bench() {
+    let (d, data, out) = dataset_and_store(1, 2, 4);
+    let vq = vqvae();
+    let mut args = common::prepare_args(s(&data), s(&out));
+    args.extend(["--annotator", "template"]);
+    args.extend(fast_var(&vq));
+    let o = run(&args);
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(stdout.contains("slices/s"), "{stdout}");
     // progress (plain lines when stderr is not a terminal): throughput and failures
@@ -122,16 +143,7 @@ fn prepare_export_stats_and_bench() {
     }
     // modes filter
     let nc = d.path().join("nc.jsonl");
-    run(&[
-        "prepare",
-        "export",
-        "--samples",
-        s(&out),
-        "--out",
-        s(&nc),
-        "--modes",
-        "non_cot",
-    ]);
+    export_modes(&out, &nc, "non_cot");
     assert_eq!(
         std::fs::read_to_string(&nc).unwrap().lines().count() * 4,
         recs.len()
@@ -276,21 +288,13 @@ fn start_server(answer_first: usize) -> Server {
 
 #[test]
 fn openai_run_killed_and_restarted_does_not_ask_twice() {
-    let d = tempfile::tempdir().unwrap();
-    let data = d.path().join("data");
-    gen(&data, 1, 1, 8);
-    let out = d.path().join("samples");
+    let (d, data, out) = dataset_and_store(1, 1, 8);
     const FIRST: usize = 3;
     let server = start_server(FIRST);
+    let vq = vqvae();
     let args = |url: &str| -> Vec<String> {
-        [
-            "prepare",
-            "--data",
-            s(&data),
-            "--split",
-            "all",
-            "--out",
-            s(&out),
+        let mut args = common::prepare_args(s(&data), s(&out));
+        args.extend([
             "--annotator",
             "openai",
             "--endpoint",
@@ -299,17 +303,10 @@ fn openai_run_killed_and_restarted_does_not_ask_twice() {
             "test-vl",
             "--concurrency",
             "1",
-            "--vqvae",
-            s(&vqvae()),
-            "--image-size",
-            "32",
-            "--var-schedule",
-            FAST,
             "--no-augment",
-        ]
-        .iter()
-        .map(|x| x.to_string())
-        .collect()
+        ]);
+        args.extend(fast_var(&vq));
+        args.iter().map(|x| x.to_string()).collect()
     };
     let mut child = bin()
         .args(args(&server.url))
@@ -361,16 +358,7 @@ fn openai_run_killed_and_restarted_does_not_ask_twice() {
     let distinct: HashSet<&String> = keys.iter().collect();
     assert_eq!(distinct.len(), keys.len(), "each slice paid once");
     let e = d.path().join("x.jsonl");
-    run(&[
-        "prepare",
-        "export",
-        "--samples",
-        s(&out),
-        "--out",
-        s(&e),
-        "--modes",
-        "t_cot",
-    ]);
+    export_modes(&out, &e, "t_cot");
     assert_eq!(
         std::fs::read_to_string(&e).unwrap().lines().count(),
         keys.len()

@@ -8,22 +8,10 @@ fn a_tiny_quickstart_reports_cot_updates_and_isr_intervals() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("qs");
     let o = out.to_str().unwrap();
-    let run = common::run(&[
-        "quickstart",
-        "--out",
-        o,
-        "--json",
-        "--scenes",
-        "5",
-        "--tasks-per-scene",
-        "1",
-        "--train-trajectories",
-        "2",
-        "--steps",
-        "5",
-        "--cot-every",
-        "2",
-    ]);
+    let mut args = vec!["quickstart", "--out", o, "--json"];
+    args.extend(common::TINY_PLAN);
+    args.extend(["--steps", "5", "--cot-every", "2"]);
+    let run = common::run(&args);
     let v: serde_json::Value = serde_json::from_slice(&run.stdout).expect("one JSON object");
     let train = &v["train"];
     assert_eq!(train["steps"], 5);

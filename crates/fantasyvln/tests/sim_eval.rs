@@ -203,36 +203,16 @@ fn metrics_table_and_bad_input() {
 
     // Not a dataset, unknown agent, unknown split.
     let res = tmp.path().join("r.jsonl");
-    let e = run_err(&[
-        "eval",
-        "--data",
-        s(tmp.path()),
-        "--agent",
-        "oracle",
-        "--out",
-        s(&res),
-    ]);
-    assert!(e.contains("not an LH-VLN dataset"), "{e}");
-    let e = run_err(&[
-        "eval",
-        "--data",
-        s(tmp.path()),
-        "--agent",
-        "clever",
-        "--out",
-        s(&res),
-    ]);
-    assert!(e.contains("clever"), "{e}");
-    let e = run_err(&[
-        "eval",
-        "--data",
-        s(tmp.path()),
-        "--agent",
-        "oracle",
-        "--split",
-        "dev",
-        "--out",
-        s(&res),
-    ]);
-    assert!(e.contains("dev"), "{e}");
+    let cases: [(&str, &[&str], &str); 3] = [
+        ("oracle", &[], "not an LH-VLN dataset"),
+        ("clever", &[], "clever"),
+        ("oracle", &["--split", "dev"], "dev"),
+    ];
+    for (agent, extra, want) in cases {
+        let mut args = vec!["eval", "--data", s(tmp.path()), "--agent", agent];
+        args.extend(extra);
+        args.extend(["--out", s(&res)]);
+        let e = run_err(&args);
+        assert!(e.contains(want), "{args:?}: {e}");
+    }
 }

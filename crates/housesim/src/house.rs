@@ -190,6 +190,15 @@ pub struct Rect {
 }
 
 impl Rect {
+    /// The same rectangle with x and z exchanged.
+    fn swap_axes(self) -> Rect {
+        Rect {
+            x0: self.z0,
+            x1: self.z1,
+            z0: self.x0,
+            z1: self.x1,
+        }
+    }
     /// Width along x.
     pub fn w(&self) -> f64 {
         self.x1 - self.x0
@@ -709,35 +718,24 @@ fn split_plan(rng: &mut ChaCha8Rng, house: Rect, n: usize, min_side: f64) -> Vec
         else {
             break;
         };
-        let r = rects[k];
-        let along_x = r.w() >= r.d();
-        let len = if along_x { r.w() } else { r.d() };
+        // A cut along z is one along x with the axes swapped.
+        let along_x = rects[k].w() >= rects[k].d();
+        let orient = |r: Rect| if along_x { r } else { r.swap_axes() };
+        let r = orient(rects[k]);
+        let len = r.w();
         let lo = min_side.max(0.35 * len);
         let hi = (len - min_side).min(0.65 * len);
         let cut = snap01(rng.random_range(lo.min(hi)..=hi.max(lo)));
-        let (a, b) = if along_x {
-            (
-                Rect {
-                    x1: r.x0 + cut,
-                    ..r
-                },
-                Rect {
-                    x0: r.x0 + cut,
-                    ..r
-                },
-            )
-        } else {
-            (
-                Rect {
-                    z1: r.z0 + cut,
-                    ..r
-                },
-                Rect {
-                    z0: r.z0 + cut,
-                    ..r
-                },
-            )
-        };
+        let (a, b) = (
+            orient(Rect {
+                x1: r.x0 + cut,
+                ..r
+            }),
+            orient(Rect {
+                x0: r.x0 + cut,
+                ..r
+            }),
+        );
         rects[k] = a;
         rects.push(b);
     }
@@ -792,58 +790,59 @@ fn assign_labels(rng: &mut ChaCha8Rng, rects: &[Rect]) -> Vec<String> {
     labels
 }
 
+/// A door through the wall rooms `ra` and `rb` share, when they touch and the shared stretch
+/// fits a door with clearance; `None` otherwise. Walls at constant z are the walls at constant
+/// x with the axes swapped.
+fn shared_wall_door(rng: &mut ChaCha8Rng, ra: Rect, rb: Rect, p: &HouseParams) -> Option<Rect> {
+    if let Some(x) = touching_side((ra.x0, ra.x1), (rb.x0, rb.x1)) {
+        door_in_wall(rng, x, (ra.z0.max(rb.z0), ra.z1.min(rb.z1)), p)
+    } else if let Some(z) = touching_side((ra.z0, ra.z1), (rb.z0, rb.z1)) {
+        door_in_wall(rng, z, (ra.x0.max(rb.x0), ra.x1.min(rb.x1)), p).map(Rect::swap_axes)
+    } else {
+        None
+    }
+}
+
+/// Where spans `a` and `b` of one axis meet end to start (either way round), if they do.
+fn touching_side(a: (f64, f64), b: (f64, f64)) -> Option<f64> {
+    let eps = 1e-6;
+    if (a.1 - b.0).abs() < eps {
+        Some(a.1)
+    } else if (b.1 - a.0).abs() < eps {
+        Some(a.0)
+    } else {
+        None
+    }
+}
+
+/// A door across the wall at `x = wall`, centred at a random snapped point of the shared
+/// stretch `(s0, s1)` along z, 0.4 from its ends; `None` when the stretch is too short.
+fn door_in_wall(
+    rng: &mut ChaCha8Rng,
+    wall: f64,
+    (s0, s1): (f64, f64),
+    p: &HouseParams,
+) -> Option<Rect> {
+    if s1 - s0 < p.door + 0.8 {
+        return None;
+    }
+    let c = snap01(rng.random_range(s0 + 0.4 + p.door / 2.0..=s1 - 0.4 - p.door / 2.0));
+    let half = 0.5 * p.wall + 0.01;
+    Some(Rect {
+        x0: wall - half,
+        x1: wall + half,
+        z0: c - p.door / 2.0,
+        z1: c + p.door / 2.0,
+    })
+}
+
 /// Doors: a random spanning tree over adjacent rooms plus a few extra loops.
 fn make_doors(rng: &mut ChaCha8Rng, rooms: &[Room], p: &HouseParams) -> Vec<Door> {
-    let eps = 1e-6;
     let mut cands: Vec<(usize, usize, Rect)> = Vec::new();
     for a in 0..rooms.len() {
         for b in a + 1..rooms.len() {
-            let (ra, rb) = (rooms[a].rect, rooms[b].rect);
-            let need = p.door + 0.8;
-            if (ra.x1 - rb.x0).abs() < eps || (rb.x1 - ra.x0).abs() < eps {
-                let x = if (ra.x1 - rb.x0).abs() < eps {
-                    ra.x1
-                } else {
-                    ra.x0
-                };
-                let (s0, s1) = (ra.z0.max(rb.z0), ra.z1.min(rb.z1));
-                if s1 - s0 >= need {
-                    let c =
-                        snap01(rng.random_range(s0 + 0.4 + p.door / 2.0..=s1 - 0.4 - p.door / 2.0));
-                    let half = 0.5 * p.wall + 0.01;
-                    cands.push((
-                        a,
-                        b,
-                        Rect {
-                            x0: x - half,
-                            x1: x + half,
-                            z0: c - p.door / 2.0,
-                            z1: c + p.door / 2.0,
-                        },
-                    ));
-                }
-            } else if (ra.z1 - rb.z0).abs() < eps || (rb.z1 - ra.z0).abs() < eps {
-                let z = if (ra.z1 - rb.z0).abs() < eps {
-                    ra.z1
-                } else {
-                    ra.z0
-                };
-                let (s0, s1) = (ra.x0.max(rb.x0), ra.x1.min(rb.x1));
-                if s1 - s0 >= need {
-                    let c =
-                        snap01(rng.random_range(s0 + 0.4 + p.door / 2.0..=s1 - 0.4 - p.door / 2.0));
-                    let half = 0.5 * p.wall + 0.01;
-                    cands.push((
-                        a,
-                        b,
-                        Rect {
-                            z0: z - half,
-                            z1: z + half,
-                            x0: c - p.door / 2.0,
-                            x1: c + p.door / 2.0,
-                        },
-                    ));
-                }
+            if let Some(door) = shared_wall_door(rng, rooms[a].rect, rooms[b].rect, p) {
+                cands.push((a, b, door));
             }
         }
     }
@@ -911,59 +910,20 @@ fn door_fixtures(doors: &[Door], p: &HouseParams) -> Vec<Object> {
         })
     };
     for d in doors {
-        let o = d.opening;
-        let lip = 0.03;
-        let post = 0.07;
-        if o.w() < o.d() {
-            let f = Rect {
-                x0: o.x0 - lip,
-                x1: o.x1 + lip,
-                ..o
-            };
-            push(f, 2.05, p.ceiling);
-            push(
-                Rect {
-                    z0: o.z0 - post,
-                    z1: o.z0,
-                    ..f
-                },
-                0.0,
-                2.05,
-            );
-            push(
-                Rect {
-                    z0: o.z1,
-                    z1: o.z1 + post,
-                    ..f
-                },
-                0.0,
-                2.05,
-            );
-        } else {
-            let f = Rect {
-                z0: o.z0 - lip,
-                z1: o.z1 + lip,
-                ..o
-            };
-            push(f, 2.05, p.ceiling);
-            push(
-                Rect {
-                    x0: o.x0 - post,
-                    x1: o.x0,
-                    ..f
-                },
-                0.0,
-                2.05,
-            );
-            push(
-                Rect {
-                    x0: o.x1,
-                    x1: o.x1 + post,
-                    ..f
-                },
-                0.0,
-                2.05,
-            );
+        // The frame of a door through a wall at constant x; through a wall at constant z it is
+        // the same with the axes swapped.
+        let across_x = d.opening.w() < d.opening.d();
+        let orient = |r: Rect| if across_x { r } else { r.swap_axes() };
+        let o = orient(d.opening);
+        let (lip, post) = (0.03, 0.07);
+        let lintel = Rect {
+            x0: o.x0 - lip,
+            x1: o.x1 + lip,
+            ..o
+        };
+        push(orient(lintel), 2.05, p.ceiling);
+        for (z0, z1) in [(o.z0 - post, o.z0), (o.z1, o.z1 + post)] {
+            push(orient(Rect { z0, z1, ..lintel }), 0.0, 2.05);
         }
     }
     out
@@ -972,37 +932,26 @@ fn door_fixtures(doors: &[Door], p: &HouseParams) -> Vec<Object> {
 fn wall_spot(rng: &mut ChaCha8Rng, it: &Rect, ph: &Physique, gap: f64) -> Option<Rect> {
     let side = rng.random_range(0..4);
     let (w, d) = (ph.width, ph.depth);
-    let along = if side < 2 { it.w() } else { it.d() };
-    if along < w + 0.1 || (if side < 2 { it.d() } else { it.w() }) < d + 0.6 {
+    // Sides 0 and 1 are the walls at min and max z; 2 and 3 the same with the axes swapped.
+    let swapped = side >= 2;
+    let orient = |r: Rect| if swapped { r.swap_axes() } else { r };
+    let room = orient(*it);
+    let along = room.w();
+    if along < w + 0.1 || room.d() < d + 0.6 {
         return None;
     }
     let t = rng.random_range(0.05..=along - w - 0.05);
-    Some(match side {
-        0 => Rect {
-            x0: it.x0 + t,
-            x1: it.x0 + t + w,
-            z0: it.z0 + gap,
-            z1: it.z0 + gap + d,
-        },
-        1 => Rect {
-            x0: it.x0 + t,
-            x1: it.x0 + t + w,
-            z0: it.z1 - gap - d,
-            z1: it.z1 - gap,
-        },
-        2 => Rect {
-            z0: it.z0 + t,
-            z1: it.z0 + t + w,
-            x0: it.x0 + gap,
-            x1: it.x0 + gap + d,
-        },
-        _ => Rect {
-            z0: it.z0 + t,
-            z1: it.z0 + t + w,
-            x0: it.x1 - gap - d,
-            x1: it.x1 - gap,
-        },
-    })
+    let (z0, z1) = if side % 2 == 0 {
+        (room.z0 + gap, room.z0 + gap + d)
+    } else {
+        (room.z1 - gap - d, room.z1 - gap)
+    };
+    Some(orient(Rect {
+        x0: room.x0 + t,
+        x1: room.x0 + t + w,
+        z0,
+        z1,
+    }))
 }
 
 fn corner_spot(rng: &mut ChaCha8Rng, it: &Rect, ph: &Physique) -> Option<Rect> {
@@ -1011,32 +960,19 @@ fn corner_spot(rng: &mut ChaCha8Rng, it: &Rect, ph: &Physique) -> Option<Rect> {
         return None;
     }
     let off = 0.04;
-    Some(match rng.random_range(0..4) {
-        0 => Rect {
-            x0: it.x0 + off,
-            x1: it.x0 + off + w,
-            z0: it.z0 + off,
-            z1: it.z0 + off + d,
-        },
-        1 => Rect {
-            x0: it.x1 - off - w,
-            x1: it.x1 - off,
-            z0: it.z0 + off,
-            z1: it.z0 + off + d,
-        },
-        2 => Rect {
-            x0: it.x0 + off,
-            x1: it.x0 + off + w,
-            z0: it.z1 - off - d,
-            z1: it.z1 - off,
-        },
-        _ => Rect {
-            x0: it.x1 - off - w,
-            x1: it.x1 - off,
-            z0: it.z1 - off - d,
-            z1: it.z1 - off,
-        },
-    })
+    // Corner 0 is at min x and min z; odd corners at max x, corners 2 and 3 at max z.
+    let corner = rng.random_range(0..4);
+    let (x0, x1) = if corner % 2 == 0 {
+        (it.x0 + off, it.x0 + off + w)
+    } else {
+        (it.x1 - off - w, it.x1 - off)
+    };
+    let (z0, z1) = if corner < 2 {
+        (it.z0 + off, it.z0 + off + d)
+    } else {
+        (it.z1 - off - d, it.z1 - off)
+    };
+    Some(Rect { x0, x1, z0, z1 })
 }
 
 fn center_spot(rng: &mut ChaCha8Rng, it: &Rect, ph: &Physique, margin: f64) -> Option<Rect> {

@@ -57,9 +57,6 @@ impl Agent for ForwardAgent {
     fn name(&self) -> String {
         "forward".into()
     }
-    fn reset(&mut self, _episode: &Episode) -> anyhow::Result<()> {
-        Ok(())
-    }
     fn act(
         &mut self,
         _obs: &Observation,
@@ -77,9 +74,6 @@ pub struct OracleAgent;
 impl Agent for OracleAgent {
     fn name(&self) -> String {
         "oracle".into()
-    }
-    fn reset(&mut self, _episode: &Episode) -> anyhow::Result<()> {
-        Ok(())
     }
     fn wants_privileged(&self) -> bool {
         true

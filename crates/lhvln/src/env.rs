@@ -152,8 +152,11 @@ pub trait Agent {
     /// A short name for reports (`random`, `oracle`, ...).
     fn name(&self) -> String;
     /// Called once per episode before the first observation. Conforming agents use only the
-    /// instruction; `episode` also carries the expert trajectory for the `replay` agent.
-    fn reset(&mut self, episode: &crate::Episode) -> anyhow::Result<()>;
+    /// instruction; `episode` also carries the expert trajectory for the `replay` agent. The
+    /// default does nothing, for agents that keep no per-episode state.
+    fn reset(&mut self, _episode: &crate::Episode) -> anyhow::Result<()> {
+        Ok(())
+    }
     /// Whether the loop should compute [`Privileged`] information each step (costs time).
     fn wants_privileged(&self) -> bool {
         false

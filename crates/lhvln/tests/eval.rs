@@ -4,8 +4,9 @@
 use std::sync::{Arc, Mutex};
 
 use lhvln::agents::{make_agent, ReplayAgent};
-use lhvln::eval::{evaluate, recorded_trace, run_episode, EvalOptions, StartMode};
+use lhvln::eval::{evaluate, recorded_trace, run_episode, AgentFactory, EvalOptions, StartMode};
 use lhvln::metrics::{compute_buckets, IsrMode};
+use lhvln::EvalSummary;
 use lhvln::{
     Action, Agent, Env, Episode, EpisodeKind, Observation, Pose, Privileged, Robot, Target, Views,
 };
@@ -218,9 +219,6 @@ impl Script {
 impl Agent for Script {
     fn name(&self) -> String {
         "script".into()
-    }
-    fn reset(&mut self, _episode: &Episode) -> anyhow::Result<()> {
-        Ok(())
     }
     fn act(
         &mut self,
@@ -536,7 +534,6 @@ fn agents_need_not_be_send_and_are_built_once_per_worker() {
             )
         })
         .collect();
-    let make_env = |_: &Episode| -> anyhow::Result<Box<dyn Env>> { Ok(Box::new(RoomEnv::new())) };
     let built = std::sync::atomic::AtomicUsize::new(0);
     let make = || -> anyhow::Result<Box<dyn Agent>> {
         built.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
@@ -545,19 +542,9 @@ fn agents_need_not_be_send_and_are_built_once_per_worker() {
             _rc: std::rc::Rc::new(()),
         }))
     };
-    let on = |_: &lhvln::EpisodeRecord| Ok(());
     for jobs in [1, 2] {
         built.store(0, std::sync::atomic::Ordering::SeqCst);
-        let s = evaluate(
-            &eps,
-            &make_env,
-            &make,
-            &EvalOptions::default(),
-            jobs,
-            None,
-            &on,
-        )
-        .unwrap();
+        let s = evaluate_in_rooms(&eps, &make, jobs).unwrap();
         assert!(
             built.load(std::sync::atomic::Ordering::SeqCst) <= jobs,
             "one agent per worker"
@@ -579,21 +566,30 @@ fn a_failing_episode_stops_the_run_with_its_id() {
         .map(|i| episode(&format!("f_{i}"), &["bed"], [2.0, 2.0], 180))
         .collect();
     eps[2].expert_actions = None;
-    let make_env = |_: &Episode| -> anyhow::Result<Box<dyn Env>> { Ok(Box::new(RoomEnv::new())) };
     let make = || make_agent("replay", 0);
-    let on = |_: &lhvln::EpisodeRecord| Ok(());
     for jobs in [1, 3] {
-        let e = evaluate(
-            &eps,
-            &make_env,
-            &make,
-            &EvalOptions::default(),
-            jobs,
-            None,
-            &on,
-        )
-        .unwrap_err();
+        let e = evaluate_in_rooms(&eps, &make, jobs).unwrap_err();
         let e = format!("{e:#}");
         assert!(e.contains("f_2") && e.contains("expert actions"), "{e}");
     }
+}
+
+/// [`evaluate`] of `eps` in fresh [`RoomEnv`]s over `jobs` workers, with default options, no
+/// progress bar and records dropped.
+fn evaluate_in_rooms(
+    eps: &[Episode],
+    make_agent: &AgentFactory<'_>,
+    jobs: usize,
+) -> anyhow::Result<EvalSummary> {
+    let make_env = |_: &Episode| -> anyhow::Result<Box<dyn Env>> { Ok(Box::new(RoomEnv::new())) };
+    let on = |_: &lhvln::EpisodeRecord| Ok(());
+    evaluate(
+        eps,
+        &make_env,
+        make_agent,
+        &EvalOptions::default(),
+        jobs,
+        None,
+        &on,
+    )
 }

@@ -59,7 +59,7 @@ fn png(path: &Path, shade: u8) {
 
 /// Writes the miniature dataset by hand (no use of the crate's writer).
 fn miniature(root: &Path, action_1_0: &str) {
-    let tdir = root.join("task/batch_7/2").join(INSTR);
+    let tdir = task_dir(root).join(INSTR);
     let trial = tdir.join("success/trial_1");
     std::fs::create_dir_all(&trial).unwrap();
     std::fs::write(tdir.join("config.json"), config_json()).unwrap();
@@ -110,8 +110,7 @@ fn miniature(root: &Path, action_1_0: &str) {
 
 #[test]
 fn reads_the_miniature_real_layout() {
-    let tmp = tempfile::tempdir().unwrap();
-    miniature(tmp.path(), "move_forward");
+    let tmp = miniature_in_tempdir("move_forward");
     let ds = Dataset::open(tmp.path()).unwrap();
 
     let test = ds.lh_tasks(Split::Test).unwrap();
@@ -287,28 +286,44 @@ fn err_of<T: std::fmt::Debug>(r: anyhow::Result<T>) -> String {
     format!("{:#}", r.unwrap_err())
 }
 
+/// The miniature's task folder (`task/batch_7/2`) under `root`.
+fn task_dir(root: &Path) -> std::path::PathBuf {
+    root.join("task/batch_7/2")
+}
+
+/// A fresh temporary folder holding the miniature dataset (see [`miniature`]).
+fn miniature_in_tempdir(action_1_0: &str) -> tempfile::TempDir {
+    let tmp = tempfile::tempdir().unwrap();
+    miniature(tmp.path(), action_1_0);
+    tmp
+}
+
+/// The error of listing all the LH tasks of the dataset at `root`.
+fn lh_tasks_err(root: &Path) -> String {
+    err_of(Dataset::open(root).unwrap().lh_tasks(Split::All))
+}
+
+/// The error of reading the trajectory of the first test task of the dataset at `root`.
+fn trajectory_err(root: &Path) -> String {
+    let ds = Dataset::open(root).unwrap();
+    let t = ds.lh_tasks(Split::Test).unwrap().remove(0);
+    err_of(ds.trajectory(&t))
+}
+
 #[test]
 fn unknown_action_name_is_an_error_naming_the_path() {
-    let tmp = tempfile::tempdir().unwrap();
-    miniature(tmp.path(), "fly_up");
-    let e = err_of(Dataset::open(tmp.path()).unwrap().lh_tasks(Split::All));
+    let tmp = miniature_in_tempdir("fly_up");
+    let e = lh_tasks_err(tmp.path());
     assert!(e.contains("task.json") && e.contains("fly_up"), "{e}");
 
-    let tmp = tempfile::tempdir().unwrap();
-    miniature(tmp.path(), "move_forward");
-    let trial = tmp
-        .path()
-        .join("task/batch_7/2")
-        .join(INSTR)
-        .join("success/trial_1");
+    let tmp = miniature_in_tempdir("move_forward");
+    let trial = trial_of(tmp.path());
     std::fs::rename(
         trial.join("3_move_forward_for_kitchen_table"),
         trial.join("3_jump_for_kitchen_table"),
     )
     .unwrap();
-    let ds = Dataset::open(tmp.path()).unwrap();
-    let t = ds.lh_tasks(Split::Test).unwrap().remove(0);
-    let e = err_of(ds.trajectory(&t));
+    let e = trajectory_err(tmp.path());
     assert!(
         e.contains("3_jump_for_kitchen_table") && e.contains("trial_1"),
         "{e}"
@@ -317,21 +332,16 @@ fn unknown_action_name_is_an_error_naming_the_path() {
 
 #[test]
 fn truncated_json_is_an_error_naming_the_file() {
-    let tmp = tempfile::tempdir().unwrap();
-    miniature(tmp.path(), "move_forward");
-    let cfg = tmp
-        .path()
-        .join("task/batch_7/2")
-        .join(INSTR)
-        .join("config.json");
+    let tmp = miniature_in_tempdir("move_forward");
+    let cfg = task_dir(tmp.path()).join(INSTR).join("config.json");
     let text = std::fs::read_to_string(&cfg).unwrap();
     std::fs::write(&cfg, &text[..text.len() / 2]).unwrap();
-    let e = err_of(Dataset::open(tmp.path()).unwrap().lh_tasks(Split::All));
+    let e = lh_tasks_err(tmp.path());
     assert!(e.contains("config.json") && e.contains("EOF"), "{e}");
 
     // A missing field is named.
     std::fs::write(&cfg, text.replace("\"Robot\": \"stretch\",", "")).unwrap();
-    let e = err_of(Dataset::open(tmp.path()).unwrap().lh_tasks(Split::All));
+    let e = lh_tasks_err(tmp.path());
     assert!(e.contains("config.json") && e.contains("Robot"), "{e}");
 
     // A truncated gzip episode file.
@@ -344,13 +354,8 @@ fn truncated_json_is_an_error_naming_the_file() {
 
 #[test]
 fn missing_image_is_an_error_naming_the_path() {
-    let tmp = tempfile::tempdir().unwrap();
-    miniature(tmp.path(), "move_forward");
-    let trial = tmp
-        .path()
-        .join("task/batch_7/2")
-        .join(INSTR)
-        .join("success/trial_1");
+    let tmp = miniature_in_tempdir("move_forward");
+    let trial = trial_of(tmp.path());
     std::fs::remove_file(trial.join("2_stop_for_vacuum cleaner/left.png")).unwrap();
     let ds = Dataset::open(tmp.path()).unwrap();
     let t = ds.lh_tasks(Split::Test).unwrap().remove(0);
@@ -374,16 +379,14 @@ fn not_a_dataset() {
     assert!(e.contains("not an LH-VLN dataset"), "{e}");
 }
 
+/// The miniature's one expert trial folder under `root`.
 fn trial_of(root: &Path) -> std::path::PathBuf {
-    root.join("task/batch_7/2")
-        .join(INSTR)
-        .join("success/trial_1")
+    task_dir(root).join(INSTR).join("success/trial_1")
 }
 
 #[test]
 fn a_step_folder_contradicting_task_json_is_an_error_naming_both() {
-    let tmp = tempfile::tempdir().unwrap();
-    miniature(tmp.path(), "move_forward");
+    let tmp = miniature_in_tempdir("move_forward");
     let trial = trial_of(tmp.path());
     // A valid action name, but not the one task.json gives this state.
     std::fs::rename(
@@ -391,9 +394,7 @@ fn a_step_folder_contradicting_task_json_is_an_error_naming_both() {
         trial.join("1_turn_right_for_vacuum cleaner"),
     )
     .unwrap();
-    let ds = Dataset::open(tmp.path()).unwrap();
-    let t = ds.lh_tasks(Split::Test).unwrap().remove(0);
-    let e = err_of(ds.trajectory(&t));
+    let e = trajectory_err(tmp.path());
     assert!(
         e.contains("1_turn_right_for_vacuum cleaner")
             && e.contains("turn_left")
@@ -406,9 +407,8 @@ fn a_step_folder_contradicting_task_json_is_an_error_naming_both() {
 #[test]
 fn a_task_folder_name_that_is_not_utf8_is_an_error_naming_it() {
     use std::os::unix::ffi::OsStrExt;
-    let tmp = tempfile::tempdir().unwrap();
-    miniature(tmp.path(), "move_forward");
-    let n_dir = tmp.path().join("task/batch_7/2");
+    let tmp = miniature_in_tempdir("move_forward");
+    let n_dir = task_dir(tmp.path());
     let bad = n_dir.join(std::ffi::OsStr::from_bytes(b"Go to the \xff table"));
     std::fs::create_dir_all(&bad).unwrap();
     std::fs::copy(
@@ -416,7 +416,7 @@ fn a_task_folder_name_that_is_not_utf8_is_an_error_naming_it() {
         bad.join("config.json"),
     )
     .unwrap();
-    let e = err_of(Dataset::open(tmp.path()).unwrap().lh_tasks(Split::All));
+    let e = lh_tasks_err(tmp.path());
     assert!(
         e.contains("not valid UTF-8") && e.contains("batch_7/2"),
         "{e}"
@@ -426,9 +426,8 @@ fn a_task_folder_name_that_is_not_utf8_is_an_error_naming_it() {
 #[cfg(unix)]
 #[test]
 fn a_symlinked_task_folder_is_read_like_a_real_one_and_a_dangling_link_is_named() {
-    let tmp = tempfile::tempdir().unwrap();
-    miniature(tmp.path(), "move_forward");
-    let n_dir = tmp.path().join("task/batch_7/2");
+    let tmp = miniature_in_tempdir("move_forward");
+    let n_dir = task_dir(tmp.path());
     let elsewhere = tmp.path().join("elsewhere");
     std::fs::rename(n_dir.join(INSTR), &elsewhere).unwrap();
     std::os::unix::fs::symlink(&elsewhere, n_dir.join(INSTR)).unwrap();

@@ -11,7 +11,7 @@
 //! Other devices and dtypes use [`attention_composed`]: the same spans turned into an additive
 //! mask over candle ops that have a backward (the CUDA build's path until a kernel exists).
 
-use crate::kernels::{exp_shifted, exp_shifted_sum, f32_slice, matmul};
+use crate::kernels::{exp_shifted, exp_shifted_sum, f32_slice, matmul, mul_a_b, mul_a_bt};
 use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -441,19 +441,7 @@ impl CustomOp3 for FusedAttention {
                 let kt = &k[ko + keys.start * d..ko + keys.end * d];
                 let vt = &v[vo + keys.start * d..vo + keys.end * d];
                 // S = Q K^T (K^T: element (c, j) = kt[j * d + c]).
-                let mut sc = vec![0f32; rows * nk];
-                matmul(
-                    (rows, nk, d),
-                    &mut sc,
-                    nk,
-                    false,
-                    qt,
-                    (d, 1),
-                    kt,
-                    (1, d),
-                    self.scale,
-                    false,
-                );
+                let mut sc = mul_a_bt(qt, kt, (rows, nk, d), self.scale, false);
                 tile_probs(&mut sc, &self.spans, bi, t0, &keys, None, &mut |t, lse| {
                     o[(t - t0) * w + d] = lse;
                 });
@@ -576,19 +564,7 @@ impl FusedAttention {
                         delta[i] = gr.iter().zip(orow).map(|(a, b)| a * b).sum();
                     }
                     // P from the recomputed scores and the saved log-sum-exp.
-                    let mut p = vec![0f32; rows * nk];
-                    matmul(
-                        (rows, nk, d),
-                        &mut p,
-                        nk,
-                        false,
-                        qt,
-                        (d, 1),
-                        kt,
-                        (1, d),
-                        self.scale,
-                        false,
-                    );
+                    let mut p = mul_a_bt(qt, kt, (rows, nk, d), self.scale, false);
                     let lse = |t: usize| res[(bh * l + t) * w + d];
                     tile_probs(
                         &mut p,
@@ -613,19 +589,7 @@ impl FusedAttention {
                         false,
                     );
                     // dP = dO V^T, then dS = P * (dP - D) * scale, in place.
-                    let mut ds = vec![0f32; rows * nk];
-                    matmul(
-                        (rows, nk, d),
-                        &mut ds,
-                        nk,
-                        false,
-                        &go,
-                        (d, 1),
-                        vt,
-                        (1, d),
-                        1.0,
-                        false,
-                    );
+                    let mut ds = mul_a_bt(&go, vt, (rows, nk, d), 1.0, false);
                     for i in 0..rows {
                         let (dsr, pr) = (&mut ds[i * nk..(i + 1) * nk], &p[i * nk..(i + 1) * nk]);
                         for (x, &pp) in dsr.iter_mut().zip(pr) {
@@ -633,19 +597,7 @@ impl FusedAttention {
                         }
                     }
                     // dQ = dS K; dK += dS^T Q.
-                    let mut dqt = vec![0f32; rows * d];
-                    matmul(
-                        (rows, d, nk),
-                        &mut dqt,
-                        d,
-                        false,
-                        &ds,
-                        (nk, 1),
-                        kt,
-                        (d, 1),
-                        1.0,
-                        false,
-                    );
+                    let dqt = mul_a_b(&ds, kt, (rows, d, nk), 1.0, false);
                     matmul(
                         (nk, d, rows),
                         &mut dk[keys.start * d..keys.end * d],

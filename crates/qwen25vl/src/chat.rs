@@ -197,19 +197,22 @@ impl Encoded {
     }
 }
 
+/// The default system prompt the template inserts: `opts`' one, unless the conversation already
+/// opens with a system message.
+fn default_system<'a>(messages: &[Message], opts: &'a ChatOptions) -> Option<&'a str> {
+    let opens_with_system = messages.first().is_some_and(|m| m.role == Role::System);
+    opts.default_system
+        .as_deref()
+        .filter(|_| !opens_with_system)
+}
+
 /// Renders the template as text with one `<|image_pad|>` per image (as `apply_chat_template`
 /// does, before the processor's expansion).
 pub fn render(messages: &[Message], opts: &ChatOptions) -> String {
     let mut s = String::new();
     let mut image_count = 0usize;
-    if let Some(sys) = &opts.default_system {
-        if messages
-            .first()
-            .map(|m| m.role != Role::System)
-            .unwrap_or(true)
-        {
-            s.push_str(&format!("{IM_START}system\n{sys}{IM_END}\n"));
-        }
+    if let Some(sys) = default_system(messages, opts) {
+        s.push_str(&format!("{IM_START}system\n{sys}{IM_END}\n"));
     }
     for m in messages {
         s.push_str(&format!("{IM_START}{}\n", m.role.as_str()));
@@ -248,17 +251,11 @@ pub fn encode(
         answer_mask: Vec::new(),
     };
     let mut image_count = 0usize;
-    if let Some(sys) = &opts.default_system {
-        if messages
-            .first()
-            .map(|m| m.role != Role::System)
-            .unwrap_or(true)
-        {
-            e.push_id(sp.im_start, 1, false);
-            e.push_text(tok, &format!("system\n{sys}"), false)?;
-            e.push_id(sp.im_end, 1, false);
-            e.push_text(tok, "\n", false)?;
-        }
+    if let Some(sys) = default_system(messages, opts) {
+        e.push_id(sp.im_start, 1, false);
+        e.push_text(tok, &format!("system\n{sys}"), false)?;
+        e.push_id(sp.im_end, 1, false);
+        e.push_text(tok, "\n", false)?;
     }
     for (mi, m) in messages.iter().enumerate() {
         let answer = m.role == Role::Assistant;

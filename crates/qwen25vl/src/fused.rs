@@ -12,6 +12,7 @@
 //! callers keep the composed candle ops, which the tests compare these against.
 
 use crate::kernels::{self, exp_in_place, f32_slice, matmul, with_f32, with_f32s};
+use crate::kernels::{mul_a_b, mul_a_bt, mul_at_b};
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape};
 use candle_core::{Tensor, D};
 use rayon::prelude::*;
@@ -64,19 +65,7 @@ struct FrozenLinearOp {
 /// `y (n x out) = x W^T + b`.
 fn linear_forward(x: &[f32], w: &[f32], bias: Option<&[f32]>, n: usize, inp: usize) -> Vec<f32> {
     let out = w.len() / inp;
-    let mut y = vec![0f32; n * out];
-    matmul(
-        (n, out, inp),
-        &mut y,
-        out,
-        false,
-        x,
-        (inp, 1),
-        w,
-        (1, inp),
-        1.0,
-        true,
-    );
+    let mut y = mul_a_bt(x, w, (n, out, inp), 1.0, true);
     if let Some(b) = bias {
         y.par_chunks_mut(out * ROWS_PER_TASK).for_each(|rows| {
             for row in rows.chunks_mut(out) {
@@ -90,20 +79,7 @@ fn linear_forward(x: &[f32], w: &[f32], bias: Option<&[f32]>, n: usize, inp: usi
 /// `dx (n x in) = g (n x out) · W (out x in)`.
 fn linear_input_grad(g: &[f32], w: &[f32], n: usize, inp: usize) -> Vec<f32> {
     let out = w.len() / inp;
-    let mut dx = vec![0f32; n * inp];
-    matmul(
-        (n, inp, out),
-        &mut dx,
-        inp,
-        false,
-        g,
-        (out, 1),
-        w,
-        (inp, 1),
-        1.0,
-        true,
-    );
-    dx
+    mul_a_b(g, w, (n, inp, out), 1.0, true)
 }
 
 /// `W + s B A` (`[out, in]`).
@@ -220,59 +196,11 @@ impl CustomOp3 for LoraLinearOp {
             // dx = g (W + s B A).
             let dx = linear_input_grad(g, &merged_weight(w, a, b, s, inp), n, inp);
             // dA = s (g B)^T x  [r, in].
-            let mut gb = vec![0f32; n * r];
-            matmul(
-                (n, r, out),
-                &mut gb,
-                r,
-                false,
-                g,
-                (out, 1),
-                b,
-                (r, 1),
-                1.0,
-                true,
-            );
-            let mut da = vec![0f32; r * inp];
-            matmul(
-                (r, inp, n),
-                &mut da,
-                inp,
-                false,
-                &gb,
-                (1, r),
-                x,
-                (inp, 1),
-                s,
-                true,
-            );
+            let gb = mul_a_b(g, b, (n, r, out), 1.0, true);
+            let da = mul_at_b(&gb, x, (r, inp, n), s, true);
             // dB = s g^T (x A^T)  [out, r].
-            let mut low = vec![0f32; n * r];
-            matmul(
-                (n, r, inp),
-                &mut low,
-                r,
-                false,
-                x,
-                (inp, 1),
-                a,
-                (1, inp),
-                1.0,
-                true,
-            );
-            let mut db = vec![0f32; out * r];
-            matmul(
-                (out, r, n),
-                &mut db,
-                r,
-                false,
-                g,
-                (1, out),
-                &low,
-                (r, 1),
-                s,
-                true,
-            );
+            let low = mul_a_bt(x, a, (n, r, inp), 1.0, true);
+            let db = mul_at_b(g, &low, (out, r, n), s, true);
             (dx, da, db)
         })?;
         Ok((
@@ -697,20 +625,8 @@ impl CustomOp2 for LinearCrossEntropyOp {
             .enumerate()
             .for_each(|(task, o)| {
                 let (r0, rows) = (task * LCE_ROWS, o.len() / CE_COLS);
-                let mut lg = vec![0f32; rows * v];
                 let xs = &x[r0 * h..(r0 + rows) * h];
-                matmul(
-                    (rows, v, h),
-                    &mut lg,
-                    v,
-                    false,
-                    xs,
-                    (h, 1),
-                    w,
-                    (1, h),
-                    1.0,
-                    false,
-                );
+                let mut lg = mul_a_bt(xs, w, (rows, v, h), 1.0, false);
                 for (j, (row, o)) in lg.chunks_mut(v).zip(o.chunks_mut(CE_COLS)).enumerate() {
                     let i = r0 + j;
                     o.copy_from_slice(&ce_row(row, self.0.targets[i], self.0.weights[i]));
@@ -749,19 +665,7 @@ impl CustomOp2 for LinearCrossEntropyOp {
                                 return dw; // no row of the block counts: no gradient
                             }
                             let xs = &x[r0 * h..(r0 + rows) * h];
-                            let mut dl = vec![0f32; rows * v];
-                            matmul(
-                                (rows, v, h),
-                                &mut dl,
-                                v,
-                                false,
-                                xs,
-                                (h, 1),
-                                w,
-                                (1, h),
-                                1.0,
-                                false,
-                            );
+                            let mut dl = mul_a_bt(xs, w, (rows, v, h), 1.0, false);
                             for (j, row) in dl.chunks_mut(v).enumerate() {
                                 let i = r0 + j;
                                 ce_row_grad(row, res[i * CE_COLS + 2], targets[i], cs[j]);

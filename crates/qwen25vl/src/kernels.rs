@@ -4,7 +4,7 @@
 
 use candle_core::{CpuStorage, Layout, Result, Storage, Tensor};
 
-pub(crate) use vecmath::matmul;
+pub(crate) use vecmath::{matmul, mul_a_b, mul_a_bt, mul_at_b};
 
 /// The contiguous f32 slice of a CPU storage seen through `layout`, or an error naming `what`.
 pub(crate) fn f32_slice<'a>(s: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a [f32]> {

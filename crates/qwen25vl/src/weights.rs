@@ -48,6 +48,15 @@ pub struct Weights {
     text_prefix: String,
 }
 
+/// `files` as one comma-separated list, for error messages.
+fn list_files(files: &[PathBuf]) -> String {
+    files
+        .iter()
+        .map(|f| f.display().to_string())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// Lists the safetensors files of a checkpoint directory: the shards named by
 /// `model.safetensors.index.json` when present, else `model.safetensors`, else every `*.safetensors`.
 pub fn checkpoint_files(dir: &Path) -> Result<Vec<PathBuf>> {
@@ -116,16 +125,8 @@ impl Weights {
     /// Opens the given safetensors files as one store.
     pub fn from_files(files: &[PathBuf], dtype: DType, device: &Device) -> Result<Self> {
         // SAFETY: the files are memory-mapped read-only; they must not be modified while open.
-        let st = unsafe { MmapedSafetensors::multi(files) }.with_context(|| {
-            format!(
-                "opening safetensors {}",
-                files
-                    .iter()
-                    .map(|f| f.display().to_string())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            )
-        })?;
+        let st = unsafe { MmapedSafetensors::multi(files) }
+            .with_context(|| format!("opening safetensors {}", list_files(files)))?;
         let mut w = Weights {
             source: Source::Files {
                 st,
@@ -220,11 +221,7 @@ impl Weights {
                 let view = st.get(&key).map_err(|_| {
                     anyhow!(
                         "checkpoint is missing tensor `{key}` (hub name `{hub_key}`) in {}",
-                        files
-                            .iter()
-                            .map(|f| f.display().to_string())
-                            .collect::<Vec<_>>()
-                            .join(", ")
+                        list_files(files)
                     )
                 })?;
                 if view.shape() != shape {

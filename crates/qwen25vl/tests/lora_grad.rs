@@ -147,13 +147,7 @@ fn every_lora_factor_and_new_token_row_gets_a_gradient() {
         let g = grads
             .get(p.var.as_tensor())
             .unwrap_or_else(|| panic!("{} has no gradient", p.name));
-        let m = g
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let m = common::abs_max(g);
         if p.name.ends_with("lora_A.weight") {
             assert_eq!(m, 0.0, "{}: with B = 0 the gradient of A is 0", p.name);
         } else {

@@ -39,15 +39,47 @@ fn randomize_b(l: &LoraLinear, seed_scale: f32) {
     .unwrap();
 }
 
+/// A LoRA config with rank `r`, scale numerator `alpha` and `dropout`, the rest default.
+fn lora(r: usize, alpha: f64, dropout: f64) -> LoraConfig {
+    LoraConfig {
+        r,
+        alpha,
+        dropout,
+        ..Default::default()
+    }
+}
+
+/// A layer with an attached adapter (init `seed`) whose B is random with std `b_std`, so the
+/// adapter path is not zero.
+fn adapted(
+    (out, inp, bias): (usize, usize, bool),
+    dtype: DType,
+    cfg: &LoraConfig,
+    seed: u64,
+    b_std: f32,
+) -> LoraLinear {
+    let mut l = layer(out, inp, bias, dtype);
+    l.attach_adapter(cfg, seed).unwrap();
+    randomize_b(&l, b_std);
+    l
+}
+
+/// The gradients of `sum(forward(x)²)`.
+fn square_sum_grads(l: &LoraLinear, x: &Tensor) -> candle_core::backprop::GradStore {
+    l.forward(x)
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap()
+}
+
 #[test]
 fn peft_init_and_identity_at_init() {
     let mut l = layer(24, 40, true, DType::F32);
-    let cfg = LoraConfig {
-        r: 8,
-        alpha: 16.0,
-        dropout: 0.0,
-        ..Default::default()
-    };
+    let cfg = lora(8, 16.0, 0.0);
     let x = common::randn(1.0, (3, 5, 40), 104).unwrap();
     let before = l.forward(&x).unwrap();
     l.attach_adapter(&cfg, 7).unwrap();
@@ -61,16 +93,7 @@ fn peft_init_and_identity_at_init() {
     // Uniform on [-bound, bound]: the sample std is close to bound / sqrt(3).
     let std = (a.iter().map(|v| v * v).sum::<f32>() / a.len() as f32).sqrt();
     assert!((std - bound / 3f32.sqrt()).abs() < 0.1 * bound, "std {std}");
-    assert_eq!(
-        ad.b.as_tensor()
-            .abs()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap(),
-        0.0
-    );
+    assert_eq!(common::abs_sum(ad.b.as_tensor()), 0.0);
     assert_eq!(max_abs(&before, &l.forward(&x).unwrap()), 0.0);
     // Same seed, same init; a second adapter is refused.
     let mut l2 = layer(24, 40, true, DType::F32);
@@ -95,15 +118,7 @@ fn peft_init_and_identity_at_init() {
 
 #[test]
 fn forward_equals_the_peft_formula() {
-    let mut l = layer(12, 20, true, DType::F32);
-    let cfg = LoraConfig {
-        r: 4,
-        alpha: 12.0,
-        dropout: 0.0,
-        ..Default::default()
-    };
-    l.attach_adapter(&cfg, 1).unwrap();
-    randomize_b(&l, 0.3);
+    let l = adapted((12, 20, true), DType::F32, &lora(4, 12.0, 0.0), 1, 0.3);
     let x = common::randn(1.0, (7, 20), 105).unwrap();
     let ad = l.adapter.as_ref().unwrap();
     let want = (x
@@ -124,16 +139,8 @@ fn forward_equals_the_peft_formula() {
 #[test]
 fn merge_equals_unmerged_and_unmerge_restores() {
     for dtype in [DType::F32, DType::F64] {
-        let mut l = layer(32, 48, false, dtype);
+        let mut l = adapted((32, 48, false), dtype, &lora(8, 32.0, 0.0), 3, 0.2);
         let orig = l.weight.clone();
-        let cfg = LoraConfig {
-            r: 8,
-            alpha: 32.0,
-            dropout: 0.0,
-            ..Default::default()
-        };
-        l.attach_adapter(&cfg, 3).unwrap();
-        randomize_b(&l, 0.2);
         let x = common::randn(1.0, (2, 6, 48), 106)
             .unwrap()
             .to_dtype(dtype)
@@ -228,15 +235,7 @@ fn targets_only_language_model_linears_by_default() {
 
 #[test]
 fn frozen_adapter_gets_no_gradient_and_dropout_only_in_training() {
-    let mut l = layer(6, 10, true, DType::F32);
-    let cfg = LoraConfig {
-        r: 2,
-        alpha: 4.0,
-        dropout: 0.5,
-        ..Default::default()
-    };
-    l.attach_adapter(&cfg, 5).unwrap();
-    randomize_b(&l, 0.5);
+    let mut l = adapted((6, 10, true), DType::F32, &lora(2, 4.0, 0.5), 5, 0.5);
     let x = common::randn(1.0, (64, 10), 107).unwrap();
     let eval = l.forward(&x).unwrap();
     assert_eq!(
@@ -253,27 +252,11 @@ fn frozen_adapter_gets_no_gradient_and_dropout_only_in_training() {
     let t = Trainable::collect([("x", &l)], None, None);
     assert_eq!(t.len(), 2);
     assert_eq!(t.num_params(), 2 * 10 + 6 * 2);
-    let g = l
-        .forward(&x)
-        .unwrap()
-        .sqr()
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .backward()
-        .unwrap();
+    let g = square_sum_grads(&l, &x);
     assert!(t.missing_grads(&g).unwrap().is_empty());
     assert!(g.get(&l.weight).is_none(), "the base weight is frozen");
     l.set_frozen(true);
-    let g = l
-        .forward(&x)
-        .unwrap()
-        .sqr()
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .backward()
-        .unwrap();
+    let g = square_sum_grads(&l, &x);
     assert_eq!(t.missing_grads(&g).unwrap().len(), 2);
     assert!(Trainable::collect([("x", &l)], None, None).is_empty());
 }
@@ -281,15 +264,7 @@ fn frozen_adapter_gets_no_gradient_and_dropout_only_in_training() {
 #[test]
 fn gradients_match_finite_differences_f64() {
     let dev = Device::Cpu;
-    let mut l = layer(5, 7, true, DType::F64);
-    let cfg = LoraConfig {
-        r: 3,
-        alpha: 6.0,
-        dropout: 0.0,
-        ..Default::default()
-    };
-    l.attach_adapter(&cfg, 11).unwrap();
-    randomize_b(&l, 0.4);
+    let l = adapted((5, 7, true), DType::F64, &lora(3, 6.0, 0.0), 11, 0.4);
     let x = common::randn(1.0, (4, 7), 108)
         .unwrap()
         .to_dtype(DType::F64)

@@ -71,14 +71,44 @@ fn copy_fixture(
     std::fs::copy(dir.join("config.json"), to.join("config.json")).unwrap();
 }
 
+/// The fixture, its model, the embeddings of its images (inference) and its prompt ids.
+fn loaded_prompt() -> (Fx, Qwen25VL, Tensor, Vec<u32>) {
+    let fx = fixture();
+    let m = Qwen25VL::load(&common::upstream_tiny(), DType::F32, &Device::Cpu).unwrap();
+    let emb = m
+        .encode_images(&fx.pv, &fx.grids, ForwardMode::Inference)
+        .unwrap();
+    let ids: Vec<u32> = fx.ids.flatten_all().unwrap().to_vec1().unwrap();
+    (fx, m, emb, ids)
+}
+
+/// A copy of the tiny fixture in a fresh temporary folder, without checkpoint tensor `key`.
+fn fixture_without(key: &str) -> tempfile::TempDir {
+    let t = tempfile::tempdir().unwrap();
+    copy_fixture(t.path(), |k| (k != key).then(|| k.to_string()), |_| {});
+    t
+}
+
+/// The error of loading the checkpoint in `dir`, with its whole context chain.
+fn load_err(dir: &Path) -> String {
+    format!(
+        "{:#}",
+        Qwen25VL::load(dir, DType::F32, &Device::Cpu).unwrap_err()
+    )
+}
+
+/// The JSON file at `path`.
+fn read_json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
 #[test]
 fn three_config_layouts_agree() {
     let dir = common::upstream_tiny();
     let hub = Config::from_path(&dir.join("config.json")).unwrap();
     let v5 = Config::from_path(&dir.join("config.transformers5.json")).unwrap();
     // transformers 4.57 layout: nested text_config with rope_scaling, vision in_channels.
-    let raw: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    let raw = read_json(&dir.join("config.json"));
     let mut text = serde_json::Map::new();
     let mut top = serde_json::Map::new();
     for (k, v) in raw.as_object().unwrap() {
@@ -122,12 +152,11 @@ fn three_config_layouts_agree() {
 #[test]
 fn config_missing_field_is_named() {
     let dir = common::upstream_tiny();
-    let mut raw: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    let mut raw = read_json(&dir.join("config.json"));
     raw.as_object_mut().unwrap().remove("num_key_value_heads");
     let err = Config::from_value(&raw).unwrap_err().to_string();
     assert!(err.contains("num_key_value_heads"), "{err}");
-    raw = serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    raw = read_json(&dir.join("config.json"));
     raw["vision_config"]
         .as_object_mut()
         .unwrap()
@@ -138,16 +167,8 @@ fn config_missing_field_is_named() {
 
 #[test]
 fn checkpoint_missing_key_or_wrong_shape_is_named() {
-    let t = tempfile::tempdir().unwrap();
-    copy_fixture(
-        t.path(),
-        |k| (k != "model.layers.1.mlp.up_proj.weight").then(|| k.to_string()),
-        |_| {},
-    );
-    let err = format!(
-        "{:#}",
-        Qwen25VL::load(t.path(), DType::F32, &Device::Cpu).unwrap_err()
-    );
+    let t = fixture_without("model.layers.1.mlp.up_proj.weight");
+    let err = load_err(t.path());
     assert!(
         err.contains("model.layers.1.mlp.up_proj.weight") && err.contains("missing"),
         "{err}"
@@ -164,10 +185,7 @@ fn checkpoint_missing_key_or_wrong_shape_is_named() {
             );
         },
     );
-    let err = format!(
-        "{:#}",
-        Qwen25VL::load(t.path(), DType::F32, &Device::Cpu).unwrap_err()
-    );
+    let err = load_err(t.path());
     assert!(
         err.contains("visual.blocks.0.attn.qkv.bias")
             && err.contains("[95]")
@@ -225,20 +243,10 @@ fn long_key_names_and_sharded_index_load_the_same_model() {
 
 #[test]
 fn tied_lm_head_uses_embed_tokens() {
-    let t = tempfile::tempdir().unwrap();
-    copy_fixture(
-        t.path(),
-        |k| (k != "lm_head.weight").then(|| k.to_string()),
-        |_| {},
-    );
-    let err = format!(
-        "{:#}",
-        Qwen25VL::load(t.path(), DType::F32, &Device::Cpu).unwrap_err()
-    );
+    let t = fixture_without("lm_head.weight");
+    let err = load_err(t.path());
     assert!(err.contains("lm_head"), "{err}");
-    let mut cfg: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(t.path().join("config.json")).unwrap())
-            .unwrap();
+    let mut cfg = read_json(&t.path().join("config.json"));
     cfg["tie_word_embeddings"] = true.into();
     std::fs::write(t.path().join("config.json"), cfg.to_string()).unwrap();
     let mut m = Qwen25VL::load(t.path(), DType::F32, &Device::Cpu).unwrap();
@@ -278,16 +286,7 @@ fn half_precision_dtypes_track_f32() {
         let l = logits_of(&m, &fx, ForwardMode::Inference);
         assert_eq!(l.dtype(), dt);
         let d = max_diff(&l, &fx.logits);
-        let scale = fx
-            .logits
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let scale = common::abs_max(&fx.logits);
         eprintln!("{dt:?}: max diff {d} vs scale {scale}");
         assert!(d <= 0.05 * scale, "{dt:?}: max diff {d} vs scale {scale}");
         let got = rows(&l);
@@ -394,54 +393,33 @@ fn window_layout_dedups_empty_windows() {
 
 #[test]
 fn kv_cache_prefix_reuse_matches_full_forward() {
-    let fx = fixture();
-    let m = Qwen25VL::load(&common::upstream_tiny(), DType::F32, &Device::Cpu).unwrap();
-    let emb = m
-        .encode_images(&fx.pv, &fx.grids, ForwardMode::Inference)
-        .unwrap();
-    let ids: Vec<u32> = fx.ids.flatten_all().unwrap().to_vec1().unwrap();
+    let (fx, m, emb, ids) = loaded_prompt();
     let l = ids.len();
-    let mut g = Generator::new(&m);
-    let (full_last, reused0) = g
-        .prefill(&Prompt {
-            ids: &ids,
-            image_embeds: Some(&emb),
+    // Prefills `ids` with image embeddings `emb` into `g`: (last logits, reused positions).
+    let prefill = |g: &mut Generator, ids: &[u32], emb: &Tensor| {
+        g.prefill(&Prompt {
+            ids,
+            image_embeds: Some(emb),
             grids: &fx.grids,
         })
-        .unwrap();
+        .unwrap()
+    };
+    let mut g = Generator::new(&m);
+    let (full_last, reused0) = prefill(&mut g, &ids, &emb);
     assert_eq!(reused0, 0);
     let want = fx.logits.get(0).unwrap().get(l - 1).unwrap();
     assert!(max_diff(&full_last, &want) <= 1e-4);
     // Same prompt with a different tail: everything before the change is reused.
     let mut ids2 = ids.clone();
     ids2[l - 2] = (ids2[l - 2] + 1) % 500;
-    let (last2, reused) = g
-        .prefill(&Prompt {
-            ids: &ids2,
-            image_embeds: Some(&emb),
-            grids: &fx.grids,
-        })
-        .unwrap();
+    let (last2, reused) = prefill(&mut g, &ids2, &emb);
     assert_eq!(reused, l - 2);
-    let mut fresh = Generator::new(&m);
-    let (want2, r0) = fresh
-        .prefill(&Prompt {
-            ids: &ids2,
-            image_embeds: Some(&emb),
-            grids: &fx.grids,
-        })
-        .unwrap();
+    let (want2, r0) = prefill(&mut Generator::new(&m), &ids2, &emb);
     assert_eq!(r0, 0);
     assert!(max_diff(&last2, &want2) <= 1e-5);
     // Different image embeddings invalidate the cache from the first image token on.
     let emb3 = (&emb * 1.5).unwrap();
-    let (_, reused3) = g
-        .prefill(&Prompt {
-            ids: &ids2,
-            image_embeds: Some(&emb3),
-            grids: &fx.grids,
-        })
-        .unwrap();
+    let (_, reused3) = prefill(&mut g, &ids2, &emb3);
     let first_img = ids
         .iter()
         .position(|&t| t == m.config().image_token_id)
@@ -449,12 +427,7 @@ fn kv_cache_prefix_reuse_matches_full_forward() {
     assert_eq!(reused3, first_img);
     // Decoding one step equals the full forward over the extended sequence.
     let mut g = Generator::new(&m);
-    g.prefill(&Prompt {
-        ids: &ids,
-        image_embeds: Some(&emb),
-        grids: &fx.grids,
-    })
-    .unwrap();
+    prefill(&mut g, &ids, &emb);
     let step = g.step(42).unwrap();
     let mut ext = ids.clone();
     ext.push(42);
@@ -476,12 +449,7 @@ fn kv_cache_prefix_reuse_matches_full_forward() {
 
 #[test]
 fn constrained_and_sampled_generation() {
-    let fx = fixture();
-    let m = Qwen25VL::load(&common::upstream_tiny(), DType::F32, &Device::Cpu).unwrap();
-    let emb = m
-        .encode_images(&fx.pv, &fx.grids, ForwardMode::Inference)
-        .unwrap();
-    let ids: Vec<u32> = fx.ids.flatten_all().unwrap().to_vec1().unwrap();
+    let (fx, m, emb, ids) = loaded_prompt();
     let p = Prompt {
         ids: &ids,
         image_embeds: Some(&emb),
@@ -498,58 +466,27 @@ fn constrained_and_sampled_generation() {
     let out = Generator::new(&m).generate(&p, &opts).unwrap();
     assert_eq!(out.len(), 5);
     assert!(out.iter().all(|t| allowed.contains(t)), "{out:?}");
-    let s = Sampling::Sample {
-        temperature: 1.5,
-        top_p: 0.9,
-        seed: 3,
-    };
-    let o1 = Generator::new(&m)
-        .generate(
-            &p,
-            &GenerateOptions {
-                sampling: s,
+    // Seeded sampling is reproducible, for more than one seed.
+    for seed in [3, 4] {
+        let sample = || {
+            let sampling = Sampling::Sample {
+                temperature: 1.5,
+                top_p: 0.9,
+                seed,
+            };
+            let opts = GenerateOptions {
+                sampling,
                 max_new_tokens: 6,
                 ..Default::default()
-            },
-        )
-        .unwrap();
-    let o2 = Generator::new(&m)
-        .generate(
-            &p,
-            &GenerateOptions {
-                sampling: s,
-                max_new_tokens: 6,
-                ..Default::default()
-            },
-        )
-        .unwrap();
-    assert_eq!(o1, o2, "seeded sampling must be reproducible");
-    let s4 = Sampling::Sample {
-        temperature: 1.5,
-        top_p: 0.9,
-        seed: 4,
-    };
-    let o3 = Generator::new(&m)
-        .generate(
-            &p,
-            &GenerateOptions {
-                sampling: s4,
-                max_new_tokens: 6,
-                ..Default::default()
-            },
-        )
-        .unwrap();
-    let o4 = Generator::new(&m)
-        .generate(
-            &p,
-            &GenerateOptions {
-                sampling: s4,
-                max_new_tokens: 6,
-                ..Default::default()
-            },
-        )
-        .unwrap();
-    assert_eq!(o3, o4);
+            };
+            Generator::new(&m).generate(&p, &opts).unwrap()
+        };
+        assert_eq!(
+            sample(),
+            sample(),
+            "seed {seed}: seeded sampling must be reproducible"
+        );
+    }
     // top_p tiny => greedy.
     let logits = Tensor::new(&[0.1f32, 2.0, 1.9, -1.0], &Device::Cpu).unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
@@ -595,13 +532,7 @@ fn differentiable_forward_matches_and_carries_gradients() {
     let grads = loss.backward().unwrap();
     for v in &vars {
         let g = grads.get(v.as_tensor()).expect("gradient missing");
-        let n = g
-            .abs()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let n = common::abs_sum(g);
         assert!(n > 0.0, "zero gradient for a {:?} variable", v.dims());
     }
 }

@@ -15,6 +15,30 @@ fn extended() -> (QwenTokenizer, vocab::VocabExtension) {
     (tok, ext)
 }
 
+/// The ids the answer mask of `enc` selects, in order.
+fn answer_ids(enc: &chat::Encoded) -> Vec<u32> {
+    enc.input_ids
+        .iter()
+        .zip(&enc.answer_mask)
+        .filter(|(_, &m)| m)
+        .map(|(&i, _)| i)
+        .collect()
+}
+
+/// The processor's expansion of rendered `text`: the k-th `<|image_pad|>` becomes `counts[k]`
+/// copies.
+fn expand_image_pads(text: &str, counts: &[usize]) -> String {
+    let mut counts = counts.iter();
+    let mut expanded = String::new();
+    for (i, piece) in text.split("<|image_pad|>").enumerate() {
+        if i > 0 {
+            expanded.push_str(&"<|image_pad|>".repeat(*counts.next().unwrap()));
+        }
+        expanded.push_str(piece);
+    }
+    expanded
+}
+
 #[test]
 fn render_matches_the_qwen25vl_template() {
     let msgs = vec![Message::new(
@@ -84,15 +108,7 @@ fn encode_equals_tokenizing_the_expanded_render() {
         let mut msgs = prompt.clone();
         msgs.push(Message::text(Role::Assistant, answer));
         let text = chat::render(&msgs, &opts);
-        // The processor's expansion: the k-th <|image_pad|> becomes n_k copies.
-        let mut expanded = String::new();
-        let mut counts = [16usize, 15].into_iter();
-        for (i, piece) in text.split("<|image_pad|>").enumerate() {
-            if i > 0 {
-                expanded.push_str(&"<|image_pad|>".repeat(counts.next().unwrap()));
-            }
-            expanded.push_str(piece);
-        }
+        let expanded = expand_image_pads(&text, &[16, 15]);
         assert_eq!(enc.input_ids, tok.encode(&expanded).unwrap());
         let s = tok.specials();
         assert_eq!(
@@ -100,36 +116,23 @@ fn encode_equals_tokenizing_the_expanded_render() {
             31
         );
         // The answer mask covers exactly the assistant content and its <|im_end|>.
-        let masked: Vec<u32> = enc
-            .input_ids
-            .iter()
-            .zip(&enc.answer_mask)
-            .filter(|(_, &m)| m)
-            .map(|(&i, _)| i)
-            .collect();
+        let masked = answer_ids(&enc);
         assert_eq!(
             tok.decode(&masked, false).unwrap(),
             format!("{answer}<|im_end|>")
         );
         let first = enc.answer_mask.iter().position(|&m| m).unwrap();
-        assert_eq!(tok.decode(&enc.input_ids[..first], false).unwrap(), {
-            let t = chat::render(
-                &prompt,
-                &ChatOptions {
-                    add_generation_prompt: true,
-                    ..opts.clone()
-                },
-            );
-            let mut e = String::new();
-            let mut counts = [16usize, 15].into_iter();
-            for (i, piece) in t.split("<|image_pad|>").enumerate() {
-                if i > 0 {
-                    e.push_str(&"<|image_pad|>".repeat(counts.next().unwrap()));
-                }
-                e.push_str(piece);
-            }
-            e
-        });
+        let generation_prompt = chat::render(
+            &prompt,
+            &ChatOptions {
+                add_generation_prompt: true,
+                ..opts.clone()
+            },
+        );
+        assert_eq!(
+            tok.decode(&enc.input_ids[..first], false).unwrap(),
+            expand_image_pads(&generation_prompt, &[16, 15])
+        );
         let labels = enc.labels();
         assert_eq!(labels.len(), enc.len());
         assert!(labels[..first].iter().all(|&l| l == IGNORE_INDEX));
@@ -154,13 +157,7 @@ fn answer_mask_with_leading_newlines_in_the_answer() {
         tok.encode(&chat::render(&msgs, &ChatOptions::default()))
             .unwrap()
     );
-    let masked: Vec<u32> = enc
-        .input_ids
-        .iter()
-        .zip(&enc.answer_mask)
-        .filter(|(_, &m)| m)
-        .map(|(&i, _)| i)
-        .collect();
+    let masked = answer_ids(&enc);
     assert!(tok
         .decode(&masked, false)
         .unwrap()
@@ -246,13 +243,8 @@ fn token_rows_extend_embed_project_and_gradients() {
         }
     }
     // Base rows are untouched (including the old rows at first.. that get replaced).
-    let d = (full.narrow(0, 0, first).unwrap() - w.narrow(0, 0, first).unwrap())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap();
-    assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0);
+    let d = (full.narrow(0, 0, first).unwrap() - w.narrow(0, 0, first).unwrap()).unwrap();
+    assert_eq!(common::abs_max(&d), 0.0);
     // Make the new rows distinct, then compare the split lookup with a plain lookup.
     let extra = tr.extra.as_ref().unwrap();
     extra
@@ -268,17 +260,7 @@ fn token_rows_extend_embed_project_and_gradients() {
         .unwrap()
         .reshape((2, 4, hidden))
         .unwrap();
-    assert_eq!(
-        (e.clone() - want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap(),
-        0.0
-    );
+    assert_eq!(common::abs_max(&(e.clone() - want).unwrap()), 0.0);
     assert!(tr.embed(&Tensor::new(&[13u32], &dev).unwrap()).is_err());
     // Gradient reaches exactly the rows of the new ids that were used.
     let loss = e.sqr().unwrap().sum_all().unwrap();
@@ -292,14 +274,7 @@ fn token_rows_extend_embed_project_and_gradients() {
     let x = common::randn(1.0, (3, hidden), 203).unwrap();
     let y = tr.project(&x).unwrap();
     let want = x.matmul(&tr.weight().unwrap().t().unwrap()).unwrap();
-    let diff = (y.clone() - want)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = common::abs_max(&(y.clone() - want).unwrap());
     assert!(diff < 1e-5, "{diff}");
     let g = y.sum_all().unwrap().backward().unwrap();
     assert!(g.get(extra.as_tensor()).is_some());

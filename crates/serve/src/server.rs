@@ -285,23 +285,39 @@ impl Drop for Running {
     }
 }
 
-async fn signal() {
+/// Resolves on SIGINT or SIGTERM (SIGINT alone where SIGTERM cannot be watched): when the
+/// servers of this crate and `sim serve` start their graceful shutdown.
+pub async fn shutdown_signal() {
     #[cfg(unix)]
     {
         use tokio::signal::unix::{signal, SignalKind};
-        let mut term = match signal(SignalKind::terminate()) {
-            Ok(s) => s,
-            Err(_) => return std::future::pending().await,
-        };
-        tokio::select! {
-            _ = tokio::signal::ctrl_c() => {},
-            _ = term.recv() => {},
+        if let Ok(mut term) = signal(SignalKind::terminate()) {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {},
+                _ = term.recv() => {},
+            }
+            return;
         }
     }
-    #[cfg(not(unix))]
-    {
-        let _ = tokio::signal::ctrl_c().await;
-    }
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+/// Binds `addr` (`HOST:PORT`, port 0 picks one) for a tokio server: the non-blocking listener
+/// (for `tokio::net::TcpListener::from_std`) and the address it got.
+pub fn bind(addr: &str) -> Result<(std::net::TcpListener, std::net::SocketAddr)> {
+    let listener = std::net::TcpListener::bind(addr).with_context(|| format!("binding {addr}"))?;
+    listener.set_nonblocking(true)?;
+    let bound = listener.local_addr()?;
+    Ok((listener, bound))
+}
+
+/// The runtime a server runs on: two worker threads (requests only wait on the policy or
+/// the simulator, which run on blocking threads), IO and timers.
+pub fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
 }
 
 /// The router over an engine.
@@ -318,9 +334,7 @@ fn router(app: Arc<App>) -> Router {
 /// until [`Running::stop`] or, with `handle_signals`, SIGINT/SIGTERM: then it stops accepting,
 /// closes WebSockets with 1001 ("going away") and lets requests in flight finish.
 pub fn spawn(addr: &str, engine: Engine, cfg: ServerConfig) -> Result<Running> {
-    let listener = std::net::TcpListener::bind(addr).with_context(|| format!("binding {addr}"))?;
-    listener.set_nonblocking(true)?;
-    let bound = listener.local_addr()?;
+    let (listener, bound) = bind(addr)?;
     let (stop, stop_rx) = watch::channel(false);
     let stop = Arc::new(stop);
     let stop2 = stop.clone();
@@ -328,15 +342,11 @@ pub fn spawn(addr: &str, engine: Engine, cfg: ServerConfig) -> Result<Running> {
     let thread = std::thread::Builder::new()
         .name("fantasyvln-serve".into())
         .spawn(move || -> Result<()> {
-            let rt = tokio::runtime::Builder::new_multi_thread()
-                .worker_threads(2)
-                .enable_all()
-                .build()?;
-            rt.block_on(async move {
+            runtime()?.block_on(async move {
                 let listener = tokio::net::TcpListener::from_std(listener)?;
                 if cfg.handle_signals {
                     tokio::spawn(async move {
-                        signal().await;
+                        shutdown_signal().await;
                         eprintln!("serve: signal received, shutting down");
                         let _ = stop2.send(true);
                     });

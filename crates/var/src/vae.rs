@@ -139,12 +139,76 @@ impl Module for Upsample {
     }
 }
 
+/// The resampler that closes a level: loaded under `vb.<NAME>.conv` at a level's channels.
+trait Resampler: Sized {
+    /// The checkpoint name (`downsample`, `upsample`).
+    const NAME: &'static str;
+    /// Loads or creates the resampler's conv for `channels` channels.
+    fn load(vb: VarBuilder, channels: usize) -> Result<Self>;
+}
+
+impl Resampler for Downsample {
+    const NAME: &'static str = "downsample";
+    fn load(vb: VarBuilder, channels: usize) -> Result<Self> {
+        Ok(Self {
+            conv: conv(vb, channels, channels, 3, 2, 0)?,
+        })
+    }
+}
+
+impl Resampler for Upsample {
+    const NAME: &'static str = "upsample";
+    fn load(vb: VarBuilder, channels: usize) -> Result<Self> {
+        Ok(Self {
+            conv: conv(vb, channels, channels, 3, 1, 1)?,
+        })
+    }
+}
+
 /// One resolution level: residual blocks, optional attention after each, optional resampler.
 #[derive(Clone, Debug)]
 struct Level<R> {
     blocks: Vec<ResnetBlock>,
     attns: Vec<AttnBlock>,
     resample: Option<R>,
+}
+
+impl<R: Resampler> Level<R> {
+    /// Loads or creates one level under `vb`: `count` residual blocks `block.i` from
+    /// `*block_in` to `block_out` channels (`*block_in` becomes `block_out` after the first),
+    /// attention `attn.i` after each when `with_attn`, then the resampler when `resampled`.
+    fn new(
+        vb: VarBuilder,
+        block_in: &mut usize,
+        block_out: usize,
+        count: usize,
+        with_attn: bool,
+        resampled: bool,
+    ) -> Result<Self> {
+        let mut blocks = Vec::with_capacity(count);
+        let mut attns = Vec::new();
+        for i in 0..count {
+            blocks.push(ResnetBlock::new(
+                vb.pp("block").pp(i),
+                *block_in,
+                block_out,
+            )?);
+            *block_in = block_out;
+            if with_attn {
+                attns.push(AttnBlock::new(vb.pp("attn").pp(i), block_out)?);
+            }
+        }
+        let resample = if resampled {
+            Some(R::load(vb.pp(R::NAME).pp("conv"), *block_in)?)
+        } else {
+            None
+        };
+        Ok(Self {
+            blocks,
+            attns,
+            resample,
+        })
+    }
 }
 
 impl<R: Module> Level<R> {
@@ -211,33 +275,14 @@ impl Encoder {
         let mut down = Vec::with_capacity(n);
         let mut block_in = ch;
         for lvl in 0..n {
-            let vbl = vb.pp("down").pp(lvl);
-            let block_out = ch * cfg.ch_mult[lvl];
-            let mut blocks = Vec::new();
-            let mut attns = Vec::new();
-            for i in 0..cfg.num_res_blocks {
-                blocks.push(ResnetBlock::new(
-                    vbl.pp("block").pp(i),
-                    block_in,
-                    block_out,
-                )?);
-                block_in = block_out;
-                if lvl == n - 1 && cfg.using_sa {
-                    attns.push(AttnBlock::new(vbl.pp("attn").pp(i), block_in)?);
-                }
-            }
-            let resample = if lvl != n - 1 {
-                Some(Downsample {
-                    conv: conv(vbl.pp("downsample").pp("conv"), block_in, block_in, 3, 2, 0)?,
-                })
-            } else {
-                None
-            };
-            down.push(Level {
-                blocks,
-                attns,
-                resample,
-            });
+            down.push(Level::new(
+                vb.pp("down").pp(lvl),
+                &mut block_in,
+                ch * cfg.ch_mult[lvl],
+                cfg.num_res_blocks,
+                lvl == n - 1 && cfg.using_sa,
+                lvl != n - 1,
+            )?);
         }
         Ok(Self {
             conv_in,
@@ -281,33 +326,14 @@ impl Decoder {
         let mid = Mid::new(vb.pp("mid"), block_in, cfg.using_mid_sa)?;
         let mut up: Vec<Option<Level<Upsample>>> = (0..n).map(|_| None).collect();
         for lvl in (0..n).rev() {
-            let vbl = vb.pp("up").pp(lvl);
-            let block_out = ch * cfg.ch_mult[lvl];
-            let mut blocks = Vec::new();
-            let mut attns = Vec::new();
-            for i in 0..cfg.num_res_blocks + 1 {
-                blocks.push(ResnetBlock::new(
-                    vbl.pp("block").pp(i),
-                    block_in,
-                    block_out,
-                )?);
-                block_in = block_out;
-                if lvl == n - 1 && cfg.using_sa {
-                    attns.push(AttnBlock::new(vbl.pp("attn").pp(i), block_in)?);
-                }
-            }
-            let resample = if lvl != 0 {
-                Some(Upsample {
-                    conv: conv(vbl.pp("upsample").pp("conv"), block_in, block_in, 3, 1, 1)?,
-                })
-            } else {
-                None
-            };
-            up[lvl] = Some(Level {
-                blocks,
-                attns,
-                resample,
-            });
+            up[lvl] = Some(Level::new(
+                vb.pp("up").pp(lvl),
+                &mut block_in,
+                ch * cfg.ch_mult[lvl],
+                cfg.num_res_blocks + 1,
+                lvl == n - 1 && cfg.using_sa,
+                lvl != 0,
+            )?);
         }
         Ok(Self {
             conv_in,

@@ -250,6 +250,56 @@ pub fn matmul(
     }
 }
 
+/// The `(m, n, k)` of a product: `m x k` times `k x n`.
+pub type Dims = (usize, usize, usize);
+
+/// A new row-major `m x n` matrix `beta · A Bᵀ`, for row-major `A` (`m x k`) and `B` (`n x k`):
+/// the kernels' scores and projections (`Q Kᵀ`, `x Wᵀ`) without spelling out strides.
+#[inline]
+pub fn mul_a_bt(a: &[f32], b: &[f32], dims: Dims, beta: f32, parallel: bool) -> Vec<f32> {
+    new_product(dims, (a, (dims.2, 1)), (b, (1, dims.2)), beta, parallel)
+}
+
+/// A new row-major `m x n` matrix `beta · A B`, for row-major `A` (`m x k`) and `B` (`k x n`).
+#[inline]
+pub fn mul_a_b(a: &[f32], b: &[f32], dims: Dims, beta: f32, parallel: bool) -> Vec<f32> {
+    new_product(dims, (a, (dims.2, 1)), (b, (dims.1, 1)), beta, parallel)
+}
+
+/// A new row-major `m x n` matrix `beta · Aᵀ B`, for row-major `A` (`k x m`) and `B` (`k x n`):
+/// the weight gradients (`gᵀ x`).
+#[inline]
+pub fn mul_at_b(a: &[f32], b: &[f32], dims: Dims, beta: f32, parallel: bool) -> Vec<f32> {
+    new_product(dims, (a, (1, dims.0)), (b, (dims.1, 1)), beta, parallel)
+}
+
+/// [`matmul`] into a new zeroed row-major `m x n` matrix; operands are a slice and its
+/// `(row, column)` strides.
+#[inline]
+fn new_product(
+    dims: Dims,
+    (lhs, lhs_strides): (&[f32], (usize, usize)),
+    (rhs, rhs_strides): (&[f32], (usize, usize)),
+    beta: f32,
+    parallel: bool,
+) -> Vec<f32> {
+    let (m, n, _) = dims;
+    let mut dst = vec![0f32; m * n];
+    matmul(
+        dims,
+        &mut dst,
+        n,
+        false,
+        lhs,
+        lhs_strides,
+        rhs,
+        rhs_strides,
+        beta,
+        parallel,
+    );
+    dst
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -320,6 +370,47 @@ mod tests {
                     (g as f64 - w).abs() <= 1e-6 * w.abs().max(1.0),
                     "silu({x}) = {g}, want {w}"
                 );
+            }
+        }
+    }
+
+    /// The row-major helpers against a naive product of the transposed operands.
+    #[test]
+    fn row_major_helpers_match_a_naive_product() {
+        let (m, n, k) = (3usize, 4usize, 5usize);
+        let val = |i: usize| ((i * 29 % 17) as f32 - 8.0) * 0.25;
+        // x (r x c) row-major; `at(x, c, i, j)` is element (i, j).
+        let at = |x: &[f32], c: usize, i: usize, j: usize| x[i * c + j];
+        let a: Vec<f32> = (0..m * k).map(val).collect(); // m x k
+        let bt: Vec<f32> = (0..n * k).map(|i| val(i + 7)).collect(); // n x k
+        let b: Vec<f32> = (0..k * n).map(|i| val(i + 3)).collect(); // k x n
+        let at_: Vec<f32> = (0..k * m).map(|i| val(i + 11)).collect(); // k x m
+        let naive = |f: &dyn Fn(usize, usize, usize) -> f32| -> Vec<f32> {
+            (0..m * n)
+                .map(|ij| 0.5 * (0..k).map(|c| f(ij / n, ij % n, c)).sum::<f32>())
+                .collect()
+        };
+        let cases: [(&str, Vec<f32>, Vec<f32>); 3] = [
+            (
+                "A Bᵀ",
+                mul_a_bt(&a, &bt, (m, n, k), 0.5, false),
+                naive(&|i, j, c| at(&a, k, i, c) * at(&bt, k, j, c)),
+            ),
+            (
+                "A B",
+                mul_a_b(&a, &b, (m, n, k), 0.5, false),
+                naive(&|i, j, c| at(&a, k, i, c) * at(&b, n, c, j)),
+            ),
+            (
+                "Aᵀ B",
+                mul_at_b(&at_, &b, (m, n, k), 0.5, false),
+                naive(&|i, j, c| at(&at_, m, c, i) * at(&b, n, c, j)),
+            ),
+        ];
+        for (name, got, want) in cases {
+            assert_eq!(got.len(), m * n, "{name}: size");
+            for (g, w) in got.iter().zip(&want) {
+                assert!((g - w).abs() <= 1e-5, "{name}: {g} vs {w}");
             }
         }
     }

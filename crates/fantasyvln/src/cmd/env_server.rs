@@ -27,37 +27,16 @@ async fn op(
     )
 }
 
-async fn signal() {
-    use tokio::signal::unix::{signal, SignalKind};
-    match signal(SignalKind::terminate()) {
-        Ok(mut term) => {
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {},
-                _ = term.recv() => {},
-            }
-        }
-        Err(_) => {
-            let _ = tokio::signal::ctrl_c().await;
-        }
-    }
-}
-
 /// Serves `host` on `addr` until a signal; prints the bound address first.
 pub fn serve_blocking(addr: &str, host: Host, data: &Path) -> anyhow::Result<i32> {
-    let listener = std::net::TcpListener::bind(addr).with_context(|| format!("binding {addr}"))?;
-    listener.set_nonblocking(true)?;
-    let bound = listener.local_addr()?;
+    let (listener, bound) = serve::server::bind(addr)?;
     println!(
         "sim serve: fvln-env v1 on http://{bound} ({}; POST /v1/<op>, GET /healthz)",
         data.display()
     );
     use std::io::Write;
     std::io::stdout().flush()?;
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()?;
-    rt.block_on(async move {
+    serve::server::runtime()?.block_on(async move {
         let listener = tokio::net::TcpListener::from_std(listener)?;
         let app = axum::Router::new()
             .route("/v1/{op}", post(op))
@@ -65,7 +44,7 @@ pub fn serve_blocking(addr: &str, host: Host, data: &Path) -> anyhow::Result<i32
             .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
             .with_state(Arc::new(host));
         axum::serve(listener, app)
-            .with_graceful_shutdown(signal())
+            .with_graceful_shutdown(serve::server::shutdown_signal())
             .await
             .context("serving")
     })?;

@@ -17,3 +17,17 @@ pub mod serve;
 pub mod sim;
 pub mod train;
 pub mod var;
+
+/// The arguments of a command that runs a job of its own or one of its subcommands:
+/// `fantasyvln X --flags` runs the job with `run`, `fantasyvln X sub ...` the subcommand in
+/// `cmd` (the job's required flags are then not asked for, and job flags are refused).
+#[derive(clap::Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+pub struct JobOrSub<S: clap::Subcommand, R: clap::Args> {
+    /// The subcommand, if one is given.
+    #[command(subcommand)]
+    pub cmd: Option<S>,
+    /// The job's flags.
+    #[command(flatten)]
+    pub run: R,
+}

@@ -18,18 +18,11 @@ use umcot::vcot::{VarScales, VqVaeEncoder};
 use umcot::{Mode, SampleStore};
 
 /// Arguments of `fantasyvln prepare`: the flags of the main job, or a subcommand.
-#[derive(clap::Args)]
-#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
-pub struct Args {
-    #[command(subcommand)]
-    cmd: Option<Sub>,
-    #[command(flatten)]
-    run: RunArgs,
-}
+pub type Args = super::JobOrSub<Sub, RunArgs>;
 
 /// Subcommands of `fantasyvln prepare`.
 #[derive(clap::Subcommand)]
-enum Sub {
+pub enum Sub {
     /// Export a sample store as ms-swift JSONL (one line per slice and mode).
     Export(ExportArgs),
     /// Print counts per split and mode and token-length percentiles per mode.
@@ -40,7 +33,7 @@ enum Sub {
 
 /// Flags of the main `prepare` job.
 #[derive(clap::Args)]
-struct RunArgs {
+pub struct RunArgs {
     /// LH-VLN dataset directory (holds `task/`).
     #[arg(long, required = true)]
     data: Option<PathBuf>,
@@ -124,7 +117,7 @@ struct CommonArgs {
 
 /// Arguments of `prepare export`.
 #[derive(clap::Args)]
-struct ExportArgs {
+pub struct ExportArgs {
     /// The sample store.
     #[arg(long)]
     samples: PathBuf,
@@ -144,14 +137,14 @@ struct ExportArgs {
 
 /// Arguments of `prepare stats`.
 #[derive(clap::Args)]
-struct StatsArgs {
+pub struct StatsArgs {
     /// The sample store.
     samples: PathBuf,
 }
 
 /// Arguments of `prepare bench`.
 #[derive(clap::Args)]
-struct BenchArgs {
+pub struct BenchArgs {
     /// LH-VLN dataset directory.
     #[arg(long)]
     data: PathBuf,

@@ -8,14 +8,7 @@ use anyhow::Context;
 use umcot::policy::PolicyOptions;
 
 /// Arguments of `fantasyvln serve`.
-#[derive(clap::Args)]
-#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
-pub struct Args {
-    #[command(subcommand)]
-    cmd: Option<Cmd>,
-    #[command(flatten)]
-    serve: ServeArgs,
-}
+pub type Args = super::JobOrSub<Cmd, ServeArgs>;
 
 /// Subcommands of `fantasyvln serve`.
 #[derive(clap::Subcommand)]
@@ -123,7 +116,7 @@ fn model_name(dir: &Path) -> String {
 pub fn run(args: Args) -> anyhow::Result<i32> {
     match args.cmd {
         Some(Cmd::Bench(b)) => bench(b),
-        None => serve_main(args.serve),
+        None => serve_main(args.run),
     }
 }
 

@@ -8,18 +8,11 @@ use umcot::train::bench::{BenchModel, TrainBenchOptions};
 use umcot::train::{train_with, RunOptions, TrainConfig};
 
 /// Arguments of `fantasyvln train`: a config to train, or a subcommand.
-#[derive(clap::Args)]
-#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
-pub struct Args {
-    #[command(subcommand)]
-    cmd: Option<Sub>,
-    #[command(flatten)]
-    run: RunArgs,
-}
+pub type Args = super::JobOrSub<Sub, RunArgs>;
 
 /// Subcommands of `fantasyvln train`.
 #[derive(clap::Subcommand)]
-enum Sub {
+pub enum Sub {
     /// Time training steps on random token sequences (LoRA r32/a64 on every language-model
     /// linear layer, the 4112 FantasyVLN rows trainable, AdamW, clipping, f32); the PyTorch
     /// side is `tools/train_bench/bench_torch.py` with the same flags.
@@ -28,7 +21,7 @@ enum Sub {
 
 /// Flags of the training job.
 #[derive(clap::Args)]
-struct RunArgs {
+pub struct RunArgs {
     /// The training config (TOML: `[model]`, `[data]`, `[train]`; see README).
     #[arg(long, required = true)]
     config: Option<PathBuf>,
@@ -46,7 +39,7 @@ struct RunArgs {
 
 /// Flags of `fantasyvln train bench`.
 #[derive(clap::Args)]
-struct BenchArgs {
+pub struct BenchArgs {
     /// A directory holding a Qwen2.5-VL `config.json` (random-init weights are timed).
     #[arg(long, conflicts_with = "preset")]
     config: Option<PathBuf>,

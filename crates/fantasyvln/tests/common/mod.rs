@@ -63,3 +63,32 @@ pub fn eval_args<'a>(data: &'a str, agent: &'a str, out: &'a str) -> Vec<&'a str
         "eval", "--data", data, "--split", "all", "--agent", agent, "--out", out,
     ]
 }
+
+/// The arguments of `fantasyvln prepare` of every task (`--split all`) of `data` into the
+/// sample store `out`; callers append their own flags.
+pub fn prepare_args<'a>(data: &'a str, out: &'a str) -> Vec<&'a str> {
+    vec!["prepare", "--data", data, "--split", "all", "--out", out]
+}
+
+/// Replaces `from` by `to` in the text file at `path`, asserting that `from` occurs (so a
+/// fixture that changed shape fails here, not as a puzzling pass).
+pub fn replace_in_file(path: &std::path::Path, from: &str, to: &str) {
+    let text = std::fs::read_to_string(path).unwrap();
+    assert!(
+        text.contains(from),
+        "{} has no {from:?}: the fixture changed shape",
+        path.display()
+    );
+    std::fs::write(path, text.replace(from, to)).unwrap();
+}
+
+/// The tiny training plan of the end-to-end tests (`quickstart`, `ablation`): five houses of
+/// one task each and two training trajectories; callers add the steps and the CoT schedule.
+pub const TINY_PLAN: [&str; 6] = [
+    "--scenes",
+    "5",
+    "--tasks-per-scene",
+    "1",
+    "--train-trajectories",
+    "2",
+];

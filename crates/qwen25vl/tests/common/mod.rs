@@ -81,3 +81,13 @@ pub fn randn<S: Into<candle_core::Shape>>(
         .collect();
     candle_core::Tensor::from_vec(v, shape, &candle_core::Device::Cpu)
 }
+
+/// The largest `|x|` of an f32 tensor (the tests' distance: `abs_max(&(a - b)?)`).
+pub fn abs_max(t: &candle_core::Tensor) -> f32 {
+    t.abs().unwrap().max_all().unwrap().to_scalar().unwrap()
+}
+
+/// The sum of `|x|` over an f32 tensor (zero exactly when every entry is zero).
+pub fn abs_sum(t: &candle_core::Tensor) -> f32 {
+    t.abs().unwrap().sum_all().unwrap().to_scalar().unwrap()
+}
