@@ -11,6 +11,7 @@
 pub mod annotate;
 pub mod augment;
 pub mod export;
+pub mod mirror;
 pub mod navmodel;
 pub mod policy;
 pub mod prepare;

@@ -612,6 +612,20 @@ impl StoreWriter {
         Ok(())
     }
 
+    /// Stores `img` as PNG under its pixel hash ([`crate::prepare::image_hash`]) and returns its
+    /// reference with `src` as the source path: a whole image put, for stores built in code.
+    pub fn put_image(&mut self, img: &image::RgbImage, src: &str) -> Result<ImageRef> {
+        let hash = crate::prepare::image_hash(img);
+        let mut png = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut png, image::ImageFormat::Png)
+            .context("encoding a PNG")?;
+        self.put_image_png(&hash, png.get_ref())?;
+        Ok(ImageRef {
+            hash,
+            src: src.to_string(),
+        })
+    }
+
     /// Marks an image as stored by someone else (a parallel writer of the same store).
     pub fn note_image(&mut self, hash: &str) {
         self.images.insert(hash.to_string());

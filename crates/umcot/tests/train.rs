@@ -35,14 +35,7 @@ fn turn_left_views() -> lhvln::Views {
 }
 
 fn put(w: &mut StoreWriter, img: &RgbImage) -> Result<ImageRef> {
-    let hash = umcot::prepare::image_hash(img);
-    let mut png = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut png, image::ImageFormat::Png)?;
-    w.put_image_png(&hash, png.get_ref())?;
-    Ok(ImageRef {
-        hash,
-        src: "synthetic".into(),
-    })
+    w.put_image(img, "synthetic")
 }
 
 /// Writes a store of `n` samples whose actions are determined by the current front view.
@@ -269,6 +262,61 @@ fn cot_every_skips_the_cot_branches_between_and_resumes_exactly() -> Result<()> 
         assert_eq!(modes, want, "iteration {step}");
     }
     let mut cut = straight.clone();
+    cut.train.out = tmp.path().join("b");
+    let again = interrupt_and_resume(&cut, 3)?;
+    assert_same_losses(&full.metrics, &again.metrics)?;
+    Ok(())
+}
+
+/// The first action the checkpoint at `dir` takes on each sample of `store` (0 stop, 1 left,
+/// 2 forward, 3 right) beside the sample's own.
+fn first_actions(dir: &Path, store: &Path) -> Result<Vec<(usize, usize)>> {
+    let store = umcot::SampleStore::open(store)?;
+    let mut nav = umcot::navmodel::NavModel::load(dir, &candle_core::Device::Cpu)?;
+    store
+        .samples()
+        .iter()
+        .map(|s| {
+            let frames = store.load_images(s)?;
+            let refs: Vec<&RgbImage> = frames.iter().collect();
+            let (truth, logits) = nav.first_action_logits(s, &refs, umcot::Mode::NonCot)?;
+            let best = (0..4)
+                .max_by(|&a, &b| logits[a].total_cmp(&logits[b]))
+                .unwrap();
+            Ok((truth, best))
+        })
+        .collect()
+}
+
+/// `train.mirror = 1` trains the non-CoT branch on the mirror images only: on the synthetic
+/// store (uniform views, so a mirrored view looks the same) the policy learns the swapped turns.
+/// With `train.mirror = 0.5` and `cot_every = 2` a resumed run reproduces the uninterrupted one.
+#[test]
+fn mirror_trains_the_swapped_turns_and_resumes_exactly() -> Result<()> {
+    let tmp = tempfile::tempdir()?;
+    let store = tmp.path().join("samples");
+    synthetic_store(&store, 8)?;
+    let mut cfg = config(&store, &tmp.path().join("m"), 100, Alignment::None);
+    cfg.data.modes = vec!["non_cot".into()];
+    cfg.train.batch_size = 4;
+    cfg.train.checkpoint_every = 0;
+    cfg.train.mirror = 1.0;
+    let report = train(&cfg, RunOptions::default())?;
+    let picks = first_actions(&report.model_dir.expect("checkpoint"), &store)?;
+    let swapped = |a: usize| match a {
+        1 => 3,
+        3 => 1,
+        a => a,
+    };
+    for &(truth, best) in &picks {
+        assert_eq!(best, swapped(truth), "every (truth, argmax): {picks:?}");
+    }
+
+    let mut half = config(&store, &tmp.path().join("a"), 5, Alignment::Paper);
+    half.train.cot_every = 2;
+    half.train.mirror = 0.5;
+    let full = train(&half, RunOptions::default())?;
+    let mut cut = half.clone();
     cut.train.out = tmp.path().join("b");
     let again = interrupt_and_resume(&cut, 3)?;
     assert_same_losses(&full.metrics, &again.metrics)?;

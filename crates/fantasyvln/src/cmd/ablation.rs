@@ -31,7 +31,7 @@ use umcot::Mode;
 use super::ablation_stats::{pooled_isr, verdict, SeedStats};
 use super::quickstart::{
     base_adapter, eval_agent, metric_table, policy_options, quickstart_config, vqvae_encoder,
-    DataPlan, Policy, VQVAE_HELP,
+    DataPlan, Policy, BASE_HELP, VQVAE_HELP,
 };
 
 /// How the variants share the training budget.
@@ -103,9 +103,7 @@ pub struct Args {
     /// Added to the trained policies' `stop` logit when they decode (0: plain arg-max).
     #[arg(long, default_value_t = super::quickstart::STOP_BIAS, allow_hyphen_values = true)]
     stop_bias: f32,
-    /// The base every variant is fine-tuned from: `none` (random init) or a `fantasyvln
-    /// pretrain` output (`P/base`).
-    #[arg(long, default_value = "none")]
+    #[arg(long, default_value = "none", help = BASE_HELP)]
     base: String,
     /// Iterations between checkpoints of a run (where an interrupted run resumes from).
     #[arg(long, default_value_t = 100, value_parser = super::flags::period)]
@@ -498,7 +496,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     let vqvae = vqvae_encoder(args.vqvae.as_deref())?;
     let data_plan = args.data.plan(&vqvae)?;
     let options = policy_options(args.temperature, args.stop_bias, args.data.seed)?;
-    let base = base_adapter(&args.base)?;
+    let base = base_adapter(&args.base, &args.out)?;
     let store_of = |v: &Variant| match v.var_k {
         None => args.out.join("samples"),
         Some(k) => args.out.join(format!("samples_var1-{k}")),

@@ -48,20 +48,69 @@ pub fn vqvae_encoder(path: Option<&Path>) -> anyhow::Result<umcot::vcot::VqVaeEn
     }
 }
 
-/// The `--base` value: `none` (the random-init tiny model) or a `fantasyvln pretrain` output
-/// directory (its `base/`, or one of its checkpoints' `model/`).
-pub fn base_adapter(value: &str) -> anyhow::Result<Option<PathBuf>> {
-    if value == "none" {
-        return Ok(None);
+/// The perception base shipped in the repository (`assets/perception_base/`: `fantasyvln
+/// pretrain` on 1000 arena houses outside every dataset, its command and held-out scores in its
+/// README), built into the binary file by file so that an installed `fantasyvln` has it.
+pub const BUILTIN_BASE: [(&str, &[u8]); 5] = [
+    (
+        "adapter_config.json",
+        include_bytes!("../../../../assets/perception_base/adapter_config.json"),
+    ),
+    (
+        "adapter_model.safetensors",
+        include_bytes!("../../../../assets/perception_base/adapter_model.safetensors"),
+    ),
+    (
+        "base_config.json",
+        include_bytes!("../../../../assets/perception_base/base_config.json"),
+    ),
+    (
+        "nav_model.json",
+        include_bytes!("../../../../assets/perception_base/nav_model.json"),
+    ),
+    (
+        "tokenizer.json",
+        include_bytes!("../../../../assets/perception_base/tokenizer.json"),
+    ),
+];
+
+/// The help text of the `--base` flags.
+pub const BASE_HELP: &str = "The base the policy is fine-tuned from: `none` (the random-init \
+    tiny model), `builtin` (the perception base built into this binary, assets/perception_base/, \
+    written to OUT/perception_base; it did not beat `none` on the validation dataset, \
+    docs/EXPERIMENTS.md) or a `fantasyvln pretrain` output (`P/base`)";
+
+/// The `--base` value: `builtin` (the shipped perception base, written into
+/// `out/perception_base` where the run's checkpoints find it), `none` (the random-init tiny
+/// model) or a `fantasyvln pretrain` output directory (its `base/`, or one of its checkpoints'
+/// `model/`).
+pub fn base_adapter(value: &str, out: &Path) -> anyhow::Result<Option<PathBuf>> {
+    match value {
+        "none" => return Ok(None),
+        "builtin" => return write_builtin_base(&out.join("perception_base")).map(Some),
+        _ => {}
     }
     let dir = PathBuf::from(value);
     if !dir.join(umcot::navmodel::SPEC_FILE).exists() {
         anyhow::bail!(
-            "--base {value}: not a `fantasyvln pretrain` base directory (no {})",
+            "--base {value}: not `builtin`, `none` or a `fantasyvln pretrain` base directory (no {})",
             umcot::navmodel::SPEC_FILE
         );
     }
     Ok(Some(dir))
+}
+
+/// Writes the built-in perception base into `dir` (each file atomically, and only where it
+/// differs, so a rerun leaves a good copy alone and mends a damaged one).
+pub fn write_builtin_base(dir: &Path) -> anyhow::Result<PathBuf> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    for (name, bytes) in BUILTIN_BASE {
+        let path = dir.join(name);
+        if std::fs::read(&path).ok().as_deref() != Some(bytes) {
+            durable::write_atomic(&path, bytes)?;
+        }
+    }
+    Ok(dir.to_path_buf())
 }
 
 /// Arguments of `fantasyvln quickstart`.
@@ -96,9 +145,7 @@ pub struct Args {
     /// paper's decoding).
     #[arg(long, default_value_t = STOP_BIAS, allow_hyphen_values = true)]
     stop_bias: f32,
-    /// The base the policy is fine-tuned from: `none` (the random-init tiny model) or a
-    /// `fantasyvln pretrain` output (`P/base`).
-    #[arg(long, default_value = "none")]
+    #[arg(long, default_value = "none", help = BASE_HELP)]
     base: String,
 }
 
@@ -132,7 +179,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         &args.out.join("run"),
         args.steps,
         alignment(&args.alignment)?,
-        base_adapter(&args.base)?,
+        base_adapter(&args.base, &args.out)?,
     );
     cfg.train.cot_every = args.cot_every;
     cfg.validate()?;
@@ -579,6 +626,41 @@ pub fn eval_agent(
 mod tests {
     use super::*;
     use umcot::vcot::FutureEncoder;
+
+    /// `--base builtin` writes the shipped files, a rerun mends a damaged copy, and the result
+    /// is a base the tiny policy builds on.
+    #[test]
+    fn the_built_in_base_is_written_mended_and_usable() -> anyhow::Result<()> {
+        let tmp = tempfile::tempdir()?;
+        let dir = base_adapter("builtin", tmp.path())?.expect("a base");
+        assert_eq!(dir, tmp.path().join("perception_base"));
+        let asset = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/perception_base");
+        for (name, bytes) in BUILTIN_BASE {
+            assert_eq!(
+                std::fs::read(dir.join(name))?,
+                std::fs::read(asset.join(name))?,
+                "{name}"
+            );
+            assert_eq!(std::fs::read(dir.join(name))?, bytes, "{name}");
+        }
+        std::fs::write(dir.join("nav_model.json"), b"{")?;
+        base_adapter("builtin", tmp.path())?;
+        assert_eq!(
+            std::fs::read(dir.join("nav_model.json"))?,
+            BUILTIN_BASE[3].1
+        );
+        let cfg = quickstart_config(
+            &tmp.path().join("s"),
+            &tmp.path().join("r"),
+            1,
+            Alignment::Paper,
+            Some(dir),
+        );
+        umcot::navmodel::NavModel::new(&cfg.model, &candle_core::Device::Cpu)?;
+        assert!(base_adapter("nowhere", tmp.path()).is_err());
+        assert_eq!(base_adapter("none", tmp.path())?, None);
+        Ok(())
+    }
 
     #[test]
     fn the_built_in_domain_tokenizer_is_the_shipped_asset() {

@@ -10,7 +10,7 @@ use qwen25vl::Grid;
 use super::algorithm::{BranchTargets, ModeBatch};
 use super::frames::Frames;
 use crate::navmodel::{build_batch, NavModel, SeqBatch, SeqInput};
-use crate::store::SampleStore;
+use crate::store::{Sample, SampleStore};
 use crate::Mode;
 
 /// One sample rendered in one mode: token ids, which rows carry loss, targets.
@@ -23,6 +23,7 @@ pub(super) struct Rendered {
     actions: Vec<usize>,
 }
 
+/// Every usable sample rendered in every mode of `modes`.
 pub(super) fn render_all(
     nav: &NavModel,
     store: &SampleStore,
@@ -30,58 +31,64 @@ pub(super) fn render_all(
     modes: &[Mode],
     embeds: &HashMap<String, (Tensor, Grid)>,
 ) -> Result<Vec<Vec<Rendered>>> {
-    let action_set = nav.action_ids();
-    let answer_tok = nav.tokens.answer_start;
     usable
         .iter()
-        .map(|&i| {
-            let sample = &store.samples()[i];
-            let images: Vec<String> = sample.images().map(|r| r.hash.clone()).collect();
-            let grids: Vec<Grid> = images.iter().map(|h| embeds[h].1).collect();
-            modes
-                .iter()
-                .map(|&mode| {
-                    let enc =
-                        nav.encode(&sample.prompt(mode), &grids, Some(&sample.answer(mode)?))?;
-                    let (mut rows, mut targets, mut reasoning, mut actions) =
-                        (vec![], vec![], vec![], vec![]);
-                    let mut in_answer = false;
-                    for t in 0..enc.input_ids.len().saturating_sub(1) {
-                        let next = enc.input_ids[t + 1];
-                        if !enc.answer_mask[t + 1] {
-                            continue;
-                        }
-                        let is_action = in_answer && action_set.contains(&next);
-                        if next == answer_tok {
-                            in_answer = true;
-                        }
-                        if is_action {
-                            actions.push(rows.len());
-                        }
-                        rows.push(t);
-                        targets.push(next);
-                        reasoning.push(if is_action { 0.0 } else { 1.0 });
-                    }
-                    ensure!(
-                        actions.len() == sample.actions.len(),
-                        "slice {} mode {mode}: {} action tokens in the answer, {} actions",
-                        sample.slice_id,
-                        actions.len(),
-                        sample.actions.len()
-                    );
-                    Ok(Rendered {
-                        ids: enc.input_ids,
-                        images: images.clone(),
-                        rows,
-                        targets,
-                        reasoning,
-                        actions,
-                    })
-                })
-                .collect::<Result<Vec<_>>>()
-                .with_context(|| format!("slice {}", sample.slice_id))
-        })
+        .map(|&i| render_sample(nav, &store.samples()[i], modes, embeds))
         .collect()
+}
+
+/// One sample rendered in every mode of `modes`; its frames must be in `embeds`.
+pub(super) fn render_sample(
+    nav: &NavModel,
+    sample: &Sample,
+    modes: &[Mode],
+    embeds: &HashMap<String, (Tensor, Grid)>,
+) -> Result<Vec<Rendered>> {
+    let action_set = nav.action_ids();
+    let answer_tok = nav.tokens.answer_start;
+    let images: Vec<String> = sample.images().map(|r| r.hash.clone()).collect();
+    let grids: Vec<Grid> = images.iter().map(|h| embeds[h].1).collect();
+    modes
+        .iter()
+        .map(|&mode| {
+            let enc = nav.encode(&sample.prompt(mode), &grids, Some(&sample.answer(mode)?))?;
+            let (mut rows, mut targets, mut reasoning, mut actions) =
+                (vec![], vec![], vec![], vec![]);
+            let mut in_answer = false;
+            for t in 0..enc.input_ids.len().saturating_sub(1) {
+                let next = enc.input_ids[t + 1];
+                if !enc.answer_mask[t + 1] {
+                    continue;
+                }
+                let is_action = in_answer && action_set.contains(&next);
+                if next == answer_tok {
+                    in_answer = true;
+                }
+                if is_action {
+                    actions.push(rows.len());
+                }
+                rows.push(t);
+                targets.push(next);
+                reasoning.push(if is_action { 0.0 } else { 1.0 });
+            }
+            ensure!(
+                actions.len() == sample.actions.len(),
+                "slice {} mode {mode}: {} action tokens in the answer, {} actions",
+                sample.slice_id,
+                actions.len(),
+                sample.actions.len()
+            );
+            Ok(Rendered {
+                ids: enc.input_ids,
+                images: images.clone(),
+                rows,
+                targets,
+                reasoning,
+                actions,
+            })
+        })
+        .collect::<Result<Vec<_>>>()
+        .with_context(|| format!("slice {}", sample.slice_id))
 }
 
 /// One mode's batch of `seqs`; `stop_weight` weighs the answer's `stop` targets in the loss.

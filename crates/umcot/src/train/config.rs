@@ -87,6 +87,11 @@ pub struct TrainSettings {
     /// token (1: the paper's plain mean). `stop` is about one action in twenty, and a policy
     /// that never learns it cannot finish a subtask.
     pub stop_weight: f64,
+    /// Probability that a sample of an iteration without the CoT branches is seen in the
+    /// mirror image of its house ([`crate::mirror`]: views flipped, left and right swapped,
+    /// turns swapped); 0 (the paper) never. The CoT iterations keep every sample as stored,
+    /// since their reasoning describes the unmirrored house.
+    pub mirror: f64,
 }
 
 /// The device a `train.device` value names (the one parser of `--device`:
@@ -114,6 +119,7 @@ impl Default for TrainSettings {
             device: "cpu".into(),
             max_nonfinite_steps: 0,
             stop_weight: 1.0,
+            mirror: 0.0,
         }
     }
 }
@@ -160,6 +166,16 @@ impl TrainConfig {
             self.train.stop_weight.is_finite() && self.train.stop_weight > 0.0,
             "train.stop_weight = {} must be a finite number > 0 (1: the plain mean)",
             self.train.stop_weight
+        );
+        ensure!(
+            (0.0..=1.0).contains(&self.train.mirror),
+            "train.mirror = {} must be a probability in [0, 1]",
+            self.train.mirror
+        );
+        ensure!(
+            self.train.mirror == 0.0 || modes.contains(&Mode::NonCot),
+            "train.mirror = {} needs non_cot in data.modes (mirrored samples train it alone)",
+            self.train.mirror
         );
         ensure!(
             self.train.cot_every == 1 || modes.contains(&Mode::NonCot),

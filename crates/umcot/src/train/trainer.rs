@@ -21,7 +21,7 @@ use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 use super::algorithm::{train_iteration, BranchModel, IterationStats, StepSettings};
-use super::batching::{mode_batch, render_all, Rendered};
+use super::batching::{mode_batch, render_all, render_sample, Rendered};
 use super::checkpoint::{optimizer, CheckpointDir};
 use super::config::TrainConfig;
 use super::dist::DistEnv;
@@ -184,8 +184,22 @@ pub fn train_with(cfg: &TrainConfig, run: RunOptions, dist: &DistEnv) -> Result<
 
     // Frame embeddings once (frozen tower) or, with trainable vision adapters, the frames'
     // patches (encoded in every step's graph); then every sample rendered in every mode.
-    let frames = frame_store(&mut nav, &store, &usable, progress)?;
+    let mirror = s.mirror > 0.0;
+    let frames = frame_store(&mut nav, &store, &usable, mirror, progress)?;
     let rendered = render_all(&nav, &store, &usable, &modes, &frames.by_hash)?;
+    // The non-CoT rendering of every sample's mirror image (train.mirror).
+    let mirrored: Vec<Rendered> = if mirror {
+        usable
+            .iter()
+            .map(|&i| {
+                let m = crate::mirror::mirrored(&store.samples()[i]);
+                let mut r = render_sample(&nav, &m, &[Mode::NonCot], &frames.by_hash)?;
+                Ok(r.remove(0))
+            })
+            .collect::<Result<_>>()?
+    } else {
+        Vec::new()
+    };
 
     let action_ids = Tensor::new(&nav.action_ids(), &device)?;
     let sched = CosineSchedule::with_ratio(s.steps, s.warmup_ratio);
@@ -211,6 +225,8 @@ pub fn train_with(cfg: &TrainConfig, run: RunOptions, dist: &DistEnv) -> Result<
      -> Result<Iteration<StepRecord>> {
         // Iterations 1, 1 + k, 1 + 2k, ... carry the CoT branches (all of them with k = 1).
         let with_cot = done.is_multiple_of(s.cot_every);
+        // Mirrored samples only where no CoT branch runs beside the non-CoT one.
+        let may_mirror = mirror && !(with_cot && modes.iter().any(|&m| m != Mode::NonCot));
         let mut micro = Vec::with_capacity(s.grad_accum);
         for chunk in picks.chunks(s.batch_size) {
             let mut batches = Vec::with_capacity(modes.len());
@@ -218,7 +234,19 @@ pub fn train_with(cfg: &TrainConfig, run: RunOptions, dist: &DistEnv) -> Result<
                 if !with_cot && mode != Mode::NonCot {
                     continue;
                 }
-                let seqs: Vec<&Rendered> = chunk.iter().map(|&k| &rendered[k][mi]).collect();
+                let seqs: Vec<&Rendered> = chunk
+                    .iter()
+                    .map(|&k| {
+                        if may_mirror
+                            && mode == Mode::NonCot
+                            && mirror_pick(s.seed, done, k, s.mirror)
+                        {
+                            &mirrored[k]
+                        } else {
+                            &rendered[k][mi]
+                        }
+                    })
+                    .collect();
                 batches.push(mode_batch(
                     nav,
                     mode,
@@ -269,6 +297,20 @@ pub fn train_with(cfg: &TrainConfig, run: RunOptions, dist: &DistEnv) -> Result<
     })
 }
 
+/// Whether iteration `done` sees sample `k` mirrored: a draw with probability `p` that depends
+/// only on the seed, the iteration and the sample, so a resumed run and every rank of a
+/// data-parallel one draw alike.
+fn mirror_pick(seed: u64, done: usize, k: usize, p: f64) -> bool {
+    // splitmix64 over the three numbers.
+    let mut z = seed
+        .wrapping_add((done as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+        .wrapping_add((k as u64).wrapping_mul(0xBF58_476D_1CE4_E5B9));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    ((z >> 11) as f64 / (1u64 << 53) as f64) < p
+}
+
 fn record(stats: &IterationStats, step: usize, lr: f64, samples_per_s: f64) -> StepRecord {
     StepRecord {
         step,
@@ -279,5 +321,35 @@ fn record(stats: &IterationStats, step: usize, lr: f64, samples_per_s: f64) -> S
         modes: stats.modes.clone(),
         grad_norms: stats.grad_norms.clone(),
         samples_per_s,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::mirror_pick;
+
+    /// The draw is deterministic, takes about the asked share, and 0 and 1 mean never and always.
+    #[test]
+    fn mirror_pick_draws_its_probability() {
+        let draws = |p: f64| {
+            (0..200)
+                .flat_map(|done| (0..50).map(move |k| (done, k)))
+                .filter(|&(done, k)| mirror_pick(7, done, k, p))
+                .count()
+        };
+        assert_eq!(draws(0.0), 0);
+        assert_eq!(draws(1.0), 10_000);
+        let half = draws(0.5);
+        assert!((4_800..=5_200).contains(&half), "{half} of 10000");
+        assert_eq!(half, draws(0.5));
+        assert_ne!(
+            (0..64)
+                .map(|k| mirror_pick(7, 3, k, 0.5))
+                .collect::<Vec<_>>(),
+            (0..64)
+                .map(|k| mirror_pick(8, 3, k, 0.5))
+                .collect::<Vec<_>>(),
+            "the seed changes the draws"
+        );
     }
 }
