@@ -119,6 +119,34 @@ pub struct PretrainConfig {
     pub checkpoint_every: usize,
     /// `cpu` or `cuda[:N]`.
     pub device: String,
+    /// How "where is" is asked: right after the views (`short`), or inside the navigation
+    /// prompt with a two-target mission whose current target it asks about (`mission`).
+    #[serde(default)]
+    pub locate_form: LocateForm,
+}
+
+/// How a "where is" question is put.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LocateForm {
+    /// `VIEWS_LINE` then "Where is the bed?".
+    #[default]
+    Short,
+    /// The non-CoT navigation prompt ([`build_user_prompt`]) of the mission "Find the A in the
+    /// living room, then go to the B in the living room" with 0 or 1 stops so far, asking where
+    /// the current target is: the route a navigation policy needs, learnt in its own prompt.
+    Mission,
+}
+
+impl std::str::FromStr for LocateForm {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "short" => Ok(LocateForm::Short),
+            "mission" => Ok(LocateForm::Mission),
+            other => anyhow::bail!("locate form {other:?} is not one of short, mission"),
+        }
+    }
 }
 
 impl Default for PretrainConfig {
@@ -137,6 +165,7 @@ impl Default for PretrainConfig {
             max_grad_norm: 1.0,
             checkpoint_every: 250,
             device: "cpu".into(),
+            locate_form: LocateForm::Short,
         }
     }
 }
@@ -212,8 +241,13 @@ fn metres(d: f32) -> String {
 }
 
 /// The two questions of a sample: a description, and where one category is (half the time one
-/// the views show, otherwise any of `categories`).
-pub fn questions(s: &ViewSample, categories: &[String], rng: &mut ChaCha8Rng) -> [Question; 2] {
+/// the views show, otherwise any of `categories`), put in `form`.
+pub fn questions(
+    s: &ViewSample,
+    categories: &[String],
+    form: LocateForm,
+    rng: &mut ChaCha8Rng,
+) -> [Question; 2] {
     let describe = SIDES
         .iter()
         .zip(&s.seen)
@@ -273,10 +307,47 @@ pub fn questions(s: &ViewSample, categories: &[String], rng: &mut ChaCha8Rng) ->
         },
         Question {
             kind: Kind::Locate,
-            prompt: format!("{VIEWS_LINE}\nWhere is the {target}?"),
+            prompt: locate_prompt(&target, categories, form, rng),
             answer: locate,
         },
     ]
+}
+
+/// The "where is `target`" prompt in `form` (the draws of `mission` come after every draw of
+/// the short form, so short-form runs ask what they always asked).
+fn locate_prompt(
+    target: &str,
+    categories: &[String],
+    form: LocateForm,
+    rng: &mut ChaCha8Rng,
+) -> String {
+    match form {
+        LocateForm::Short => format!("{VIEWS_LINE}\nWhere is the {target}?"),
+        LocateForm::Mission => {
+            let others: Vec<&String> = categories.iter().filter(|c| *c != target).collect();
+            let other = match others.len() {
+                0 => target,
+                n => others[rng.random_range(0..n)].as_str(),
+            };
+            let stop_count = usize::from(rng.random_bool(0.5));
+            let (a, b) = if stop_count == 0 {
+                (target, other)
+            } else {
+                (other, target)
+            };
+            let instruction =
+                format!("Find the {a} in the living room, then go to the {b} in the living room");
+            crate::prompt::build_user_prompt(
+                crate::Mode::NonCot,
+                &crate::prompt::PromptInput {
+                    instruction: &instruction,
+                    history_count: 0,
+                    stop_count,
+                    window_size: crate::prompt::WINDOW_SIZE,
+                },
+            )
+        }
+    }
 }
 
 /// One encoded question: which sample's views, ids, the rows that carry loss and their targets.
@@ -295,7 +366,7 @@ struct QaSet {
     grids: Vec<Grid>,
 }
 
-fn qa_set(nav: &NavModel, samples: Vec<ViewSample>, seed: u64) -> Result<QaSet> {
+fn qa_set(nav: &NavModel, samples: Vec<ViewSample>, seed: u64, form: LocateForm) -> Result<QaSet> {
     ensure!(!samples.is_empty(), "the perception source gave no samples");
     // Every view has the same size, hence the same grid.
     let (w0, h0) = samples[0].views[0].dimensions();
@@ -323,7 +394,7 @@ fn qa_set(nav: &NavModel, samples: Vec<ViewSample>, seed: u64) -> Result<QaSet> 
     let mut items = Vec::with_capacity(2 * samples.len());
     for (i, s) in samples.iter().enumerate() {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (i as u64).wrapping_mul(0x9E37_79B9));
-        for q in questions(s, &categories, &mut rng) {
+        for q in questions(s, &categories, form, &mut rng) {
             let enc = nav.encode(&q.prompt, &grids, Some(&q.answer))?;
             let (mut rows, mut targets) = (Vec::new(), Vec::new());
             for t in 0..enc.input_ids.len().saturating_sub(1) {
@@ -553,7 +624,7 @@ pub fn pretrain(
     let metrics_path = out.join("metrics.jsonl");
     truncate_metrics(&metrics_path, state.step)?;
 
-    let set = qa_set(&nav, source.samples(false)?, cfg.seed)?;
+    let set = qa_set(&nav, source.samples(false)?, cfg.seed, cfg.locate_form)?;
     let sched = CosineSchedule::with_ratio(cfg.steps, cfg.warmup_ratio);
     let plan = LoopPlan {
         label: "pretrain",
@@ -627,7 +698,7 @@ pub fn score_heldout(
     source: &dyn PerceptionSource,
     device: &Device,
 ) -> Result<HeldoutScore> {
-    let set = qa_set(nav, source.samples(true)?, cfg.seed ^ 1)?;
+    let set = qa_set(nav, source.samples(true)?, cfg.seed ^ 1, cfg.locate_form)?;
     let (mut loss, mut correct, mut tokens) = (0.0, 0, 0);
     let mut exact = [(0usize, 0usize); 2];
     let mut side = (0usize, 0usize);
@@ -692,7 +763,12 @@ mod tests {
         let mut asked_bed = false;
         let mut asked_couch = false;
         for seed in 0..40 {
-            let [d, l] = questions(&s, &cats, &mut ChaCha8Rng::seed_from_u64(seed));
+            let [d, l] = questions(
+                &s,
+                &cats,
+                LocateForm::Short,
+                &mut ChaCha8Rng::seed_from_u64(seed),
+            );
             assert_eq!(
                 d.answer,
                 "left: bed 2.5 m, plant 3.0 m. front: bed 2.0 m. right: nothing."
@@ -712,5 +788,52 @@ mod tests {
             }
         }
         assert!(asked_bed && asked_couch);
+    }
+
+    /// The mission form asks about the mission's current target (the first before any stop,
+    /// the second after one) inside the navigation prompt, with the short form's answers, and
+    /// draws the short form's questions unchanged.
+    #[test]
+    fn mission_questions_ask_for_the_current_target_in_the_navigation_prompt() {
+        let s = ViewSample {
+            views: Default::default(),
+            seen: [
+                vec![seen("bed", 300, 2.26)],
+                vec![],
+                vec![seen("plant", 90, 1.2)],
+            ],
+        };
+        let cats = vec!["bed".to_string(), "couch".to_string(), "plant".to_string()];
+        let mut stops = [false; 2];
+        for seed in 0..40 {
+            let rng = || ChaCha8Rng::seed_from_u64(seed);
+            let [_, short] = questions(&s, &cats, LocateForm::Short, &mut rng());
+            let [_, l] = questions(&s, &cats, LocateForm::Mission, &mut rng());
+            assert_eq!(l.answer, short.answer, "seed {seed}");
+            let target = short.prompt.rsplit("Where is the ").next().unwrap();
+            let target = target.trim_end_matches('?');
+            let mission = l.prompt.split("# Your mission is: ").nth(1).unwrap();
+            let mission = mission.lines().next().unwrap();
+            let stop_count = if l.prompt.contains("<|stop|> 1 times") {
+                1
+            } else {
+                0
+            };
+            stops[stop_count] = true;
+            let current = mission
+                .split(", then go to the ")
+                .nth(stop_count)
+                .unwrap()
+                .trim_start_matches("Find the ");
+            assert!(
+                current.starts_with(&format!("{target} in the living room")),
+                "seed {seed}: {mission}"
+            );
+            assert!(
+                l.prompt.contains(VIEWS_LINE) && l.prompt.ends_with("<|NAV|>"),
+                "seed {seed}"
+            );
+        }
+        assert_eq!(stops, [true, true]);
     }
 }

@@ -47,6 +47,10 @@ pub struct Args {
     /// Iterations between checkpoints.
     #[arg(long, default_value_t = PretrainConfig::default().checkpoint_every, value_parser = super::flags::period)]
     checkpoint_every: usize,
+    /// How "where is" is asked: `short` (right after the views) or `mission` (inside the
+    /// navigation prompt, about the current target of a two-target mission).
+    #[arg(long, default_value = "short")]
+    locate_form: umcot::pretrain::LocateForm,
     /// Print the final report as JSON.
     #[arg(long)]
     json: bool,
@@ -70,6 +74,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
             batch_size: args.batch_size,
             lr: args.lr,
             checkpoint_every: args.checkpoint_every,
+            locate_form: args.locate_form,
             ..base
         },
         houses: HouseViews {
