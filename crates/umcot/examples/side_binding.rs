@@ -54,24 +54,7 @@ fn put(w: &mut StoreWriter, img: &RgbImage) -> Result<ImageRef> {
 }
 
 fn write_store(dir: &Path, n: usize, seed: u64, bind: bool) -> Result<()> {
-    let manifest = Manifest {
-        version: umcot::store::STORE_VERSION,
-        source: "synthetic".into(),
-        split: "train".into(),
-        var_scales: vec![4],
-        var_tokens_per_image: 16,
-        var_tokenizer: "synthetic".into(),
-        image_size: 112,
-        annotator: "synthetic".into(),
-        history_augment: false,
-        shifted_windows: false,
-        seed,
-        window: 5,
-        max_history: 20,
-        tokenizer: "tiny".into(),
-        counts: Default::default(),
-        complete: false,
-    };
+    let manifest = Manifest::synthetic(112, seed);
     let mut w = StoreWriter::create_or_resume(dir, manifest)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut samples = Vec::with_capacity(n);

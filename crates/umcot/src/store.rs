@@ -121,6 +121,30 @@ pub struct Manifest {
 }
 
 impl Manifest {
+    /// The manifest of a store written in code rather than by `prepare` (tests, probes):
+    /// `source`, `annotator` and tokenizer names say so, views of `image_size` pixels, no
+    /// augmentation, the prompt's window and history limits, 16 V-CoT tokens per image.
+    pub fn synthetic(image_size: u32, seed: u64) -> Manifest {
+        Manifest {
+            version: STORE_VERSION,
+            source: "synthetic".into(),
+            split: "train".into(),
+            var_scales: vec![4],
+            var_tokens_per_image: 16,
+            var_tokenizer: "synthetic".into(),
+            image_size,
+            annotator: "synthetic".into(),
+            history_augment: false,
+            shifted_windows: false,
+            seed,
+            window: WINDOW_SIZE,
+            max_history: crate::prompt::MAX_HISTORY,
+            tokenizer: "tiny".into(),
+            counts: Default::default(),
+            complete: false,
+        }
+    }
+
     /// Whether a resumed run with `other` settings may append to a store written with `self`.
     pub fn compatible(&self, other: &Manifest) -> Result<()> {
         let checks: [(&str, String, String); 8] = [

@@ -47,24 +47,7 @@ fn synthetic_store(dir: &Path, n: usize) -> Result<()> {
 /// and mirrored turns (left, left, forward vs right, right, forward), told apart only by their
 /// reasoning.
 fn synthetic_store_with(dir: &Path, n: usize, mirrored: bool) -> Result<()> {
-    let manifest = Manifest {
-        version: umcot::store::STORE_VERSION,
-        source: "synthetic".into(),
-        split: "train".into(),
-        var_scales: vec![4],
-        var_tokens_per_image: 16,
-        var_tokenizer: "synthetic".into(),
-        image_size: 56,
-        annotator: "synthetic".into(),
-        history_augment: false,
-        shifted_windows: false,
-        seed: 0,
-        window: 5,
-        max_history: 20,
-        tokenizer: "tiny".into(),
-        counts: Default::default(),
-        complete: false,
-    };
+    let manifest = Manifest::synthetic(56, 0);
     let mut w = StoreWriter::create_or_resume(dir, manifest)?;
     let kinds = [
         Action::MoveForward,
