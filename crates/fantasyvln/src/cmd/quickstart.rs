@@ -645,9 +645,12 @@ mod tests {
         }
         std::fs::write(dir.join("nav_model.json"), b"{")?;
         base_adapter("builtin", tmp.path())?;
+        let spec = BUILTIN_BASE
+            .iter()
+            .find(|(name, _)| *name == "nav_model.json");
         assert_eq!(
             std::fs::read(dir.join("nav_model.json"))?,
-            BUILTIN_BASE[3].1
+            spec.expect("listed").1
         );
         let cfg = quickstart_config(
             &tmp.path().join("s"),
