@@ -2,18 +2,22 @@
 //! shows (object category, visible pixels, nearest visible distance).
 //!
 //! They are the data of the tiny base's domain pretraining (`fantasyvln pretrain`), the
-//! simulator's counterpart of the captioning and grounding data a real VLM is pretrained on. No
-//! actions, instructions or expert paths are involved. Half of the poses stand within 2 m of
-//! an object and face it, so that close views (where a navigator must stop) are not rare.
+//! simulator's counterpart of the captioning and grounding data a real VLM is pretrained on.
+//! Each pose also carries the expert's first actions towards every target category of its house
+//! ([`ExpertChunk`]), for pretraining questions that are answered with actions; drawing them
+//! takes nothing from the pose generator, so the poses and views do not depend on them. Half of
+//! the poses stand within 2 m of an object and face it, so that close views (where a navigator
+//! must stop) are not rare.
 
 use image::RgbImage;
-use lhvln::Robot;
+use lhvln::{Action, Robot};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+use crate::expert;
 use crate::house::{House, HouseParams, Preset};
-use crate::motion::{AgentState, TURN_DEG};
+use crate::motion::{step, AgentState, TURN_DEG};
 use crate::render::Visibility;
 use crate::world::World;
 
@@ -40,6 +44,69 @@ pub struct PerceptionSample {
     /// Per view, the objects covering at least [`PerceptionPlan::min_fraction`] of it, most
     /// pixels first.
     pub seen: [Vec<Seen>; 3],
+    /// The expert's first actions from this pose towards each reachable category of the house,
+    /// in category order.
+    pub expert: Vec<ExpertChunk>,
+}
+
+/// The expert's first actions from a pose towards one target category.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExpertChunk {
+    /// The target category.
+    pub category: String,
+    /// Up to [`CHUNK`] actions of the greedy geodesic follower ([`expert::next_action`]),
+    /// ending at its first `stop`: what a navigation sample's answer holds.
+    pub actions: Vec<Action>,
+}
+
+/// Actions in an [`ExpertChunk`]: the navigation samples' window (the official `window_size`).
+pub const CHUNK: usize = 5;
+
+/// The expert's chunk from `start` towards every reachable category of `world` (the nearest
+/// instance, over rooms, by geodesic distance), sorted by category.
+fn expert_chunks(world: &World, start: AgentState) -> Vec<ExpertChunk> {
+    let g = &world.house.grid;
+    let radius = world.house.params.agent_radius;
+    let mut targets: Vec<(String, String)> = world
+        .house
+        .objects
+        .iter()
+        .filter(|o| o.snap.is_some())
+        .map(|o| (o.category.clone(), o.room.to_string()))
+        .collect();
+    targets.sort();
+    targets.dedup();
+    let mut best: Vec<(String, f64, Vec<Action>)> = Vec::new();
+    for (category, region) in targets {
+        let (Ok(field), Ok(finish)) = (
+            world.field(&category, &region),
+            world.finish(&category, &region),
+        ) else {
+            continue;
+        };
+        let d0 = field.at(g, start.x, start.z);
+        if !d0.is_finite() {
+            continue;
+        }
+        let mut cur = start;
+        let mut actions = Vec::with_capacity(CHUNK);
+        while actions.len() < CHUNK {
+            let a = expert::next_action(g, &field, radius, cur, &finish);
+            actions.push(a);
+            if a == Action::Stop {
+                break;
+            }
+            cur = step(g, cur, a).state;
+        }
+        match best.iter_mut().find(|b| b.0 == category) {
+            Some(b) if d0 < b.1 => *b = (category, d0, actions),
+            Some(_) => {}
+            None => best.push((category, d0, actions)),
+        }
+    }
+    best.into_iter()
+        .map(|(category, _, actions)| ExpertChunk { category, actions })
+        .collect()
 }
 
 /// Which houses and poses to draw.
@@ -139,6 +206,7 @@ fn house_samples(plan: &PerceptionPlan, house_seed: u64) -> Vec<PerceptionSample
                 state,
                 views: [v.left, v.front, v.right],
                 seen,
+                expert: expert_chunks(&world, state),
             }
         })
         .collect()
@@ -197,6 +265,7 @@ mod tests {
             assert_eq!(x.state, y.state);
             assert_eq!(x.seen, y.seen);
             assert_eq!(x.views[1], y.views[1]);
+            assert_eq!(x.expert, y.expert);
         }
         let palette = crate::house::ARENA_FURNITURE;
         let mut front_hits = 0;
@@ -210,12 +279,54 @@ mod tests {
                 assert!(seen.distance.is_finite() && seen.distance > 0.0);
             }
             front_hits += usize::from(!s.seen[1].is_empty());
+            // Every arena piece is a target; each chunk is a window cut after its first stop.
+            assert!(!s.expert.is_empty());
+            for c in &s.expert {
+                assert!(palette.contains(&c.category.as_str()), "{}", c.category);
+                assert!((1..=CHUNK).contains(&c.actions.len()));
+                let stop = c.actions.iter().position(|&a| a == Action::Stop);
+                assert!(
+                    stop.is_none_or(|k| k + 1 == c.actions.len()),
+                    "{:?}",
+                    c.actions
+                );
+            }
         }
         // Half the poses face an object within 2 m; most of those see something ahead.
         assert!(
             front_hits >= 8,
             "only {front_hits} of 24 front views show furniture"
         );
+        // Replayed, a chunk that stops ends within the goal radius of its target.
+        let mut stops = 0;
+        for x in &a {
+            let world = World::new(House::generate(
+                HouseParams::preset(plan.preset),
+                x.house_seed,
+            ));
+            let g = &world.house.grid;
+            for c in x
+                .expert
+                .iter()
+                .filter(|c| c.actions.last() == Some(&Action::Stop))
+            {
+                let room = world
+                    .house
+                    .objects
+                    .iter()
+                    .find(|o| o.category == c.category)
+                    .map(|o| o.room.to_string())
+                    .unwrap();
+                let field = world.field(&c.category, &room).unwrap();
+                let end = c
+                    .actions
+                    .iter()
+                    .fold(x.state, |s, &act| step(g, s, act).state);
+                assert!(field.at(g, end.x, end.z) < world.house.params.tasks.goal_radius);
+                stops += 1;
+            }
+        }
+        assert!(stops > 0, "no pose is within reach of a target");
         assert_ne!(
             perception_house_seed(Preset::Arena, 0, 0),
             perception_house_seed(Preset::Arena, 1, 0)

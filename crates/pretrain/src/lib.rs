@@ -14,7 +14,9 @@ use anyhow::{ensure, Context, Result};
 use housesim::perception::{perception_samples, PerceptionPlan, PerceptionSample};
 use housesim::Preset;
 use serde::{Deserialize, Serialize};
-use umcot::pretrain::{PerceptionSource, PretrainConfig, PretrainReport, Seen, ViewSample};
+use umcot::pretrain::{
+    ExpertChunk, PerceptionSource, PretrainConfig, PretrainReport, Seen, ViewSample,
+};
 use umcot::train::RunOptions;
 
 /// Which simulator houses and views a run draws (written into `OUT/pretrain.json` beside the
@@ -115,6 +117,14 @@ fn view_sample(s: PerceptionSample) -> ViewSample {
                 })
                 .collect()
         }),
+        expert: s
+            .expert
+            .into_iter()
+            .map(|c| ExpertChunk {
+                category: c.category,
+                actions: c.actions,
+            })
+            .collect(),
     }
 }
 

@@ -1,14 +1,15 @@
 //! Can the tiny policy learn on which side a named object is? A synthetic probe of the skill
 //! the arena's first actions need, with nothing else to learn:
 //! `cargo run --release -p umcot --example side_binding -- OUT_DIR [bind|side] [STEPS] [IMAGE_SIDE]
-//! [vision]` (`vision`: LoRA on the vision tower too, `model.lora_vision`).
+//! [vision|novision] [TRAIN_SAMPLES]` (`vision`: LoRA on the vision tower too, `model.lora_vision`;
+//! `TRAIN_SAMPLES` defaults to 2000).
 //!
 //! Each sample's three views are a grey, noisy room; one view holds a square of the named
 //! object's colour, and in `bind` the other two hold squares of other objects' colours. The
 //! chunk turns towards the named object (left, left, forward ... / right, right, forward ... /
 //! forward x5). `side` always names the same object, so only the view position matters;
-//! `bind` must match the instruction's word to a colour first. Trains the non-CoT branch on 2000
-//! samples, then prints the first-action accuracy on 300 new ones (chance: 1/3).
+//! `bind` must match the instruction's word to a colour first. Trains the non-CoT branch on the
+//! training samples, then prints the first-action accuracy on 300 new ones (chance: 1/3).
 
 use std::path::{Path, PathBuf};
 
@@ -104,16 +105,16 @@ fn write_store(dir: &Path, n: usize, seed: u64, bind: bool) -> Result<()> {
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    let out = PathBuf::from(
-        args.get(1)
-            .context("usage: OUT_DIR [bind|side] [STEPS] [IMAGE_SIDE] [vision]")?,
-    );
+    let out = PathBuf::from(args.get(1).context(
+        "usage: OUT_DIR [bind|side] [STEPS] [IMAGE_SIDE] [vision|novision] [TRAIN_SAMPLES]",
+    )?);
     let bind = args.get(2).map(|s| s == "bind").unwrap_or(true);
     let steps: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(1000);
     let image_side: usize = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(56);
     let lora_vision = args.get(5).is_some_and(|s| s == "vision");
+    let train_samples: usize = args.get(6).map(|s| s.parse()).transpose()?.unwrap_or(2000);
     let (train_dir, test_dir) = (out.join("train_store"), out.join("test_store"));
-    write_store(&train_dir, 2000, 1, bind)?;
+    write_store(&train_dir, train_samples, 1, bind)?;
     write_store(&test_dir, 300, 2, bind)?;
     let cfg = TrainConfig {
         model: ModelSpec {
@@ -150,7 +151,7 @@ fn main() -> Result<()> {
         right += usize::from(best == truth);
     }
     println!(
-        "{} steps, image side {image_side}, lora_vision {lora_vision}, {}: held-out first-action accuracy {:.3} (chance 0.333), loss {:.3} -> {:.3}",
+        "{} steps on {train_samples} samples, image side {image_side}, lora_vision {lora_vision}, {}: held-out first-action accuracy {:.3} (chance 0.333), loss {:.3} -> {:.3}",
         steps,
         if bind { "bind" } else { "side" },
         right as f64 / store.len() as f64,

@@ -1,9 +1,10 @@
 //! Domain pretraining of the `tiny` base, so that navigation fine-tuning starts from a model
 //! that already sees, as the paper's starts from Qwen2.5-VL.
 //!
-//! The data are perception questions about views, never navigation: "What do you see?" (each
-//! view's objects with their distance) and "Where is the bed?" (the view that shows it most and
-//! how far, or that none does). The views and what they show come from a
+//! The data are perception questions about views: "What do you see?" (each view's objects with
+//! their distance) and "Where is the bed?" (the view that shows it most and how far, or that none
+//! does), or, with [`LocateForm::Act`], the navigation prompt answered with the expert's first
+//! actions towards the current target, in houses the fine-tuning never sees. The views and what they show come from a
 //! [`PerceptionSource`] (the `pretrain` crate draws them from simulator houses); this module is
 //! the method: the questions, the run loop, the held-out scores.
 //! LoRA covers every linear layer of the language model and of the vision tower, and the
@@ -17,6 +18,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{ensure, Context, Result};
 use candle_core::{Device, Tensor};
 use image::RgbImage;
+use lhvln::Action;
 use qwen25vl::vocab::TokenRows;
 use qwen25vl::Grid;
 use rand::{Rng, SeedableRng};
@@ -60,6 +62,18 @@ pub struct ViewSample {
     pub views: [RgbImage; 3],
     /// Per view, the objects it shows, most pixels first.
     pub seen: [Vec<Seen>; 3],
+    /// The expert's first actions from this pose towards each category it can reach (empty
+    /// where the source has no expert: then [`LocateForm::Act`] asks no question of the sample).
+    pub expert: Vec<ExpertChunk>,
+}
+
+/// The expert's first actions from a sample's pose towards one target category.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExpertChunk {
+    /// The target category (the word the mission uses).
+    pub category: String,
+    /// Up to [`crate::prompt::WINDOW_SIZE`] actions, ending at the first `stop`.
+    pub actions: Vec<Action>,
 }
 
 /// Where the views of a pretraining run come from (a simulator, a labelled image set).
@@ -119,8 +133,9 @@ pub struct PretrainConfig {
     pub checkpoint_every: usize,
     /// `cpu` or `cuda[:N]`.
     pub device: String,
-    /// How "where is" is asked: right after the views (`short`), or inside the navigation
-    /// prompt with a two-target mission whose current target it asks about (`mission`).
+    /// How "where is" is asked: right after the views (`short`), inside the navigation prompt
+    /// with a two-target mission whose current target it asks about (`mission`), or that prompt
+    /// answered with the expert's actions (`act`).
     #[serde(default)]
     pub locate_form: LocateForm,
 }
@@ -136,6 +151,10 @@ pub enum LocateForm {
     /// living room, then go to the B in the living room" with 0 or 1 stops so far, asking where
     /// the current target is: the route a navigation policy needs, learnt in its own prompt.
     Mission,
+    /// The mission form's prompt, answered as a non-CoT navigation sample is: the expert's
+    /// first actions from the pose towards the current target ([`ViewSample::expert`]). The
+    /// navigation step itself, in as many houses and poses as the source draws.
+    Act,
 }
 
 impl std::str::FromStr for LocateForm {
@@ -144,7 +163,8 @@ impl std::str::FromStr for LocateForm {
         match s {
             "short" => Ok(LocateForm::Short),
             "mission" => Ok(LocateForm::Mission),
-            other => anyhow::bail!("locate form {other:?} is not one of short, mission"),
+            "act" => Ok(LocateForm::Act),
+            other => anyhow::bail!("locate form {other:?} is not one of short, mission, act"),
         }
     }
 }
@@ -222,6 +242,8 @@ pub enum Kind {
     Describe,
     /// "Where is the X?"
     Locate,
+    /// The navigation prompt, answered with actions ([`LocateForm::Act`]).
+    Act,
 }
 
 /// One question about a sample's views with its reference answer.
@@ -240,14 +262,16 @@ fn metres(d: f32) -> String {
     format!("{:.1} m", (d * 2.0).round() / 2.0)
 }
 
-/// The two questions of a sample: a description, and where one category is (half the time one
-/// the views show, otherwise any of `categories`), put in `form`.
+/// The questions of a sample: a description, and where one category is (half the time one the
+/// views show, otherwise any of `categories`), put in `form`. [`LocateForm::Act`] asks about a
+/// category the expert can reach (half the time one the views show) and answers with the
+/// expert's actions; a sample without expert chunks gets the description alone.
 pub fn questions(
     s: &ViewSample,
     categories: &[String],
     form: LocateForm,
     rng: &mut ChaCha8Rng,
-) -> [Question; 2] {
+) -> Vec<Question> {
     let describe = SIDES
         .iter()
         .zip(&s.seen)
@@ -270,6 +294,17 @@ pub fn questions(
         .flatten()
         .map(|o| o.category.as_str())
         .collect();
+    let describe = Question {
+        kind: Kind::Describe,
+        prompt: format!("{VIEWS_LINE}\nWhat do you see?"),
+        answer: describe,
+    };
+    if form == LocateForm::Act {
+        return match act_question(s, &visible, categories, rng) {
+            Some(q) => vec![describe, q],
+            None => vec![describe],
+        };
+    }
     let target = if !visible.is_empty() && (categories.is_empty() || rng.random_bool(0.5)) {
         visible[rng.random_range(0..visible.len())].to_string()
     } else if categories.is_empty() {
@@ -299,18 +334,44 @@ pub fn questions(
         }
         None => "not in view.".to_string(),
     };
-    [
-        Question {
-            kind: Kind::Describe,
-            prompt: format!("{VIEWS_LINE}\nWhat do you see?"),
-            answer: describe,
-        },
+    vec![
+        describe,
         Question {
             kind: Kind::Locate,
             prompt: locate_prompt(&target, categories, form, rng),
             answer: locate,
         },
     ]
+}
+
+/// The [`LocateForm::Act`] question of a sample: the mission prompt about a category the
+/// expert reaches (half the time one of `visible`), answered with its chunk.
+fn act_question(
+    s: &ViewSample,
+    visible: &[&str],
+    categories: &[String],
+    rng: &mut ChaCha8Rng,
+) -> Option<Question> {
+    if s.expert.is_empty() {
+        return None;
+    }
+    let seen: Vec<&ExpertChunk> = s
+        .expert
+        .iter()
+        .filter(|c| visible.contains(&c.category.as_str()))
+        .collect();
+    let chunk = if !seen.is_empty() && rng.random_bool(0.5) {
+        seen[rng.random_range(0..seen.len())]
+    } else {
+        &s.expert[rng.random_range(0..s.expert.len())]
+    };
+    let answer = crate::prompt::build_answer(crate::Mode::NonCot, None, None, &chunk.actions)
+        .expect("a non-CoT answer needs no reasoning");
+    Some(Question {
+        kind: Kind::Act,
+        prompt: locate_prompt(&chunk.category, categories, LocateForm::Mission, rng),
+        answer,
+    })
 }
 
 /// The "where is `target`" prompt in `form` (the draws of `mission` come after every draw of
@@ -323,7 +384,7 @@ fn locate_prompt(
 ) -> String {
     match form {
         LocateForm::Short => format!("{VIEWS_LINE}\nWhere is the {target}?"),
-        LocateForm::Mission => {
+        LocateForm::Mission | LocateForm::Act => {
             let others: Vec<&String> = categories.iter().filter(|c| *c != target).collect();
             let other = match others.len() {
                 0 => target,
@@ -357,6 +418,9 @@ struct Item {
     ids: Vec<u32>,
     rows: Vec<usize>,
     targets: Vec<u32>,
+    /// The target that carries the answer's decision: the first (the view, or "not"), or in an
+    /// [`Kind::Act`] answer the first action.
+    key: usize,
 }
 
 /// The samples of a source and their questions, encoded.
@@ -391,6 +455,7 @@ fn qa_set(nav: &NavModel, samples: Vec<ViewSample>, seed: u64, form: LocateForm)
         "no view of the {} samples shows an object: nothing to ask about",
         samples.len()
     );
+    let actions = nav.action_ids();
     let mut items = Vec::with_capacity(2 * samples.len());
     for (i, s) in samples.iter().enumerate() {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (i as u64).wrapping_mul(0x9E37_79B9));
@@ -403,12 +468,20 @@ fn qa_set(nav: &NavModel, samples: Vec<ViewSample>, seed: u64, form: LocateForm)
                     targets.push(enc.input_ids[t + 1]);
                 }
             }
+            let key = match q.kind {
+                Kind::Act => targets
+                    .iter()
+                    .position(|t| actions.contains(t))
+                    .context("an action answer without an action token")?,
+                Kind::Describe | Kind::Locate => 0,
+            };
             items.push(Item {
                 sample: i,
                 kind: q.kind,
                 ids: enc.input_ids,
                 rows,
                 targets,
+                key,
             });
         }
     }
@@ -426,8 +499,8 @@ struct BatchScore {
     tokens: usize,
     /// Per item: every answer token right (evaluation batches only).
     exact: Vec<bool>,
-    /// Per item: the first answer token right (evaluation batches only).
-    first_right: Vec<bool>,
+    /// Per item: the deciding answer token ([`Item::key`]) right (evaluation batches only).
+    key_right: Vec<bool>,
 }
 
 fn score_batch(
@@ -462,14 +535,14 @@ fn score_batch(
         .collect();
     let n = targets.len();
     // Per-answer scores are for evaluation; a training step needs only the loss.
-    let (mut exact, mut first_right) = (Vec::new(), Vec::new());
+    let (mut exact, mut key_right) = (Vec::new(), Vec::new());
     if !grad {
         let pred: Vec<u32> = logits.argmax(1)?.to_vec1()?;
         let mut off = 0;
         for &k in picks {
-            let m = set.items[k].targets.len();
+            let (m, key) = (set.items[k].targets.len(), set.items[k].key);
             exact.push(pred[off..off + m] == targets[off..off + m]);
-            first_right.push(m > 0 && pred[off] == targets[off]);
+            key_right.push(key < m && pred[off + key] == targets[off + key]);
             off += m;
         }
     }
@@ -483,7 +556,7 @@ fn score_batch(
         correct_tokens: ce.correct,
         tokens: ce.count,
         exact,
-        first_right,
+        key_right,
     })
 }
 
@@ -528,6 +601,15 @@ pub struct HeldoutScore {
     pub locate_side_majority: f64,
     /// Share of descriptions with every token right.
     pub describe_exact: f64,
+    /// Share of [`Kind::Act`] answers whose first action is right ([`LocateForm::Act`] runs).
+    #[serde(default)]
+    pub act_first: f64,
+    /// The share of [`HeldoutScore::act_first`] answering with the most frequent first action.
+    #[serde(default)]
+    pub act_first_majority: f64,
+    /// Share of [`Kind::Act`] answers with every action right.
+    #[serde(default)]
+    pub act_exact: f64,
 }
 
 /// What a finished run reports.
@@ -700,39 +782,41 @@ pub fn score_heldout(
 ) -> Result<HeldoutScore> {
     let set = qa_set(nav, source.samples(true)?, cfg.seed ^ 1, cfg.locate_form)?;
     let (mut loss, mut correct, mut tokens) = (0.0, 0, 0);
-    let mut exact = [(0usize, 0usize); 2];
-    let mut side = (0usize, 0usize);
+    // Per kind (Describe, Locate, Act): answers all right, deciding token right, answers.
+    let mut tally = [(0usize, 0usize, 0usize); 3];
     let all: Vec<usize> = (0..set.items.len()).collect();
     for chunk in all.chunks(cfg.batch_size.max(1)) {
         let s = score_batch(nav, &set, chunk, false, device)?;
         loss += s.loss.to_scalar::<f32>()? as f64 * s.tokens as f64;
         correct += s.correct_tokens;
         tokens += s.tokens;
-        for ((&k, ok), first) in chunk.iter().zip(s.exact).zip(s.first_right) {
-            let locate = set.items[k].kind == Kind::Locate;
-            let e = &mut exact[usize::from(locate)];
-            e.0 += usize::from(ok);
-            e.1 += 1;
-            if locate {
-                side.0 += usize::from(first);
-                side.1 += 1;
-            }
+        for ((&k, ok), key) in chunk.iter().zip(s.exact).zip(s.key_right) {
+            let t = &mut tally[set.items[k].kind as usize];
+            t.0 += usize::from(ok);
+            t.1 += usize::from(key);
+            t.2 += 1;
         }
     }
-    let mut firsts = std::collections::HashMap::<u32, usize>::new();
-    for it in set.items.iter().filter(|i| i.kind == Kind::Locate) {
-        *firsts.entry(it.targets[0]).or_default() += 1;
-    }
-    let majority = firsts.values().copied().max().unwrap_or(0);
-    let share = |(a, n): (usize, usize)| a as f64 / n.max(1) as f64;
+    let majority = |kind: Kind| {
+        let mut keys = std::collections::HashMap::<u32, usize>::new();
+        for it in set.items.iter().filter(|i| i.kind == kind) {
+            *keys.entry(it.targets[it.key]).or_default() += 1;
+        }
+        keys.values().copied().max().unwrap_or(0)
+    };
+    let share = |a: usize, n: usize| a as f64 / n.max(1) as f64;
+    let [describe, locate, act] = tally;
     Ok(HeldoutScore {
         questions: set.items.len(),
         loss: loss / tokens.max(1) as f64,
         token_acc: correct as f64 / tokens.max(1) as f64,
-        describe_exact: share(exact[0]),
-        locate_exact: share(exact[1]),
-        locate_side: share(side),
-        locate_side_majority: share((majority, side.1)),
+        describe_exact: share(describe.0, describe.2),
+        locate_exact: share(locate.0, locate.2),
+        locate_side: share(locate.1, locate.2),
+        locate_side_majority: share(majority(Kind::Locate), locate.2),
+        act_first: share(act.1, act.2),
+        act_first_majority: share(majority(Kind::Act), act.2),
+        act_exact: share(act.0, act.2),
     })
 }
 
@@ -758,17 +842,20 @@ mod tests {
                 vec![seen("bed", 900, 1.9)],
                 vec![],
             ],
+            expert: vec![],
         };
         let cats = vec!["couch".to_string()];
         let mut asked_bed = false;
         let mut asked_couch = false;
         for seed in 0..40 {
-            let [d, l] = questions(
+            let [d, l]: [Question; 2] = questions(
                 &s,
                 &cats,
                 LocateForm::Short,
                 &mut ChaCha8Rng::seed_from_u64(seed),
-            );
+            )
+            .try_into()
+            .unwrap();
             assert_eq!(
                 d.answer,
                 "left: bed 2.5 m, plant 3.0 m. front: bed 2.0 m. right: nothing."
@@ -802,13 +889,18 @@ mod tests {
                 vec![],
                 vec![seen("plant", 90, 1.2)],
             ],
+            expert: vec![],
         };
         let cats = vec!["bed".to_string(), "couch".to_string(), "plant".to_string()];
         let mut stops = [false; 2];
         for seed in 0..40 {
             let rng = || ChaCha8Rng::seed_from_u64(seed);
-            let [_, short] = questions(&s, &cats, LocateForm::Short, &mut rng());
-            let [_, l] = questions(&s, &cats, LocateForm::Mission, &mut rng());
+            let [_, short]: [Question; 2] = questions(&s, &cats, LocateForm::Short, &mut rng())
+                .try_into()
+                .unwrap();
+            let [_, l]: [Question; 2] = questions(&s, &cats, LocateForm::Mission, &mut rng())
+                .try_into()
+                .unwrap();
             assert_eq!(l.answer, short.answer, "seed {seed}");
             let target = short.prompt.rsplit("Where is the ").next().unwrap();
             let target = target.trim_end_matches('?');
@@ -835,5 +927,67 @@ mod tests {
             );
         }
         assert_eq!(stops, [true, true]);
+    }
+
+    /// The act form asks the mission prompt about a category the expert reaches and answers
+    /// with that category's chunk, as a non-CoT sample's answer; no chunks, no question.
+    #[test]
+    fn act_questions_answer_the_mission_prompt_with_the_expert_chunk() {
+        let chunk = |category: &str, actions: Vec<Action>| ExpertChunk {
+            category: category.into(),
+            actions,
+        };
+        let mut s = ViewSample {
+            views: Default::default(),
+            seen: [vec![seen("bed", 300, 2.26)], vec![], vec![]],
+            expert: vec![
+                chunk(
+                    "bed",
+                    vec![Action::TurnLeft, Action::TurnLeft, Action::Stop],
+                ),
+                chunk("plant", vec![Action::MoveForward; 5]),
+            ],
+        };
+        let cats = vec!["bed".to_string(), "couch".to_string(), "plant".to_string()];
+        let mut asked = [false; 2];
+        for seed in 0..40 {
+            let qs = questions(
+                &s,
+                &cats,
+                LocateForm::Act,
+                &mut ChaCha8Rng::seed_from_u64(seed),
+            );
+            let [_, q]: [Question; 2] = qs.try_into().unwrap();
+            assert_eq!(q.kind, Kind::Act);
+            let mission = q.prompt.split("# Your mission is: ").nth(1).unwrap();
+            let mission = mission.lines().next().unwrap();
+            let stop_count = usize::from(q.prompt.contains("<|stop|> 1 times"));
+            let current = mission
+                .split(", then go to the ")
+                .nth(stop_count)
+                .unwrap()
+                .trim_start_matches("Find the ");
+            let (k, expected) = if current.starts_with("bed ") {
+                (
+                    0,
+                    "<think></think><var></var><answer><|left|><|left|><|stop|></answer>",
+                )
+            } else {
+                assert!(current.starts_with("plant "), "seed {seed}: {mission}");
+                (1, "<think></think><var></var><answer><|forward|><|forward|><|forward|><|forward|><|forward|></answer>")
+            };
+            asked[k] = true;
+            assert_eq!(q.answer, expected, "seed {seed}");
+        }
+        assert_eq!(asked, [true, true]);
+        s.expert.clear();
+        let qs = questions(
+            &s,
+            &cats,
+            LocateForm::Act,
+            &mut ChaCha8Rng::seed_from_u64(0),
+        );
+        assert_eq!(qs.len(), 1);
+        assert_eq!(qs[0].kind, Kind::Describe);
     }
 }

@@ -47,8 +47,9 @@ pub struct Args {
     /// Iterations between checkpoints.
     #[arg(long, default_value_t = PretrainConfig::default().checkpoint_every, value_parser = super::flags::period)]
     checkpoint_every: usize,
-    /// How "where is" is asked: `short` (right after the views) or `mission` (inside the
-    /// navigation prompt, about the current target of a two-target mission).
+    /// How "where is" is asked: `short` (right after the views), `mission` (inside the
+    /// navigation prompt, about the current target of a two-target mission) or `act` (that
+    /// prompt answered with the expert's first actions towards the target).
     #[arg(long, default_value = "short")]
     locate_form: umcot::pretrain::LocateForm,
     /// Print the final report as JSON.
