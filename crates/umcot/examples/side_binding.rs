@@ -1,11 +1,13 @@
 //! Can the tiny policy learn on which side a named object is? A synthetic probe of the skill
 //! the arena's first actions need, with nothing else to learn:
-//! `cargo run --release -p umcot --example side_binding -- OUT_DIR [bind|side] [STEPS] [IMAGE_SIDE]
+//! `cargo run --release -p umcot --example side_binding -- OUT_DIR [bind|side|colour|word] [STEPS] [IMAGE_SIDE]
 //! [vision|novision] [TRAIN_SAMPLES]` (`vision`: LoRA on the vision tower too, `model.lora_vision`;
 //! `TRAIN_SAMPLES` defaults to 2000).
 //!
 //! Each sample's three views are a grey, noisy room; one view holds a square of the named
-//! object's colour, and in `bind` the other two hold squares of other objects' colours. The
+//! object's colour, and in `bind` and `colour` the other two hold squares of other objects'
+//! colours (`colour` always names the same object: a fixed colour to find among others; `word`
+//! shows no squares and puts the side in the word: object i is on side i mod 3). The
 //! chunk turns towards the named object (left, left, forward ... / right, right, forward ... /
 //! forward x5). `side` always names the same object, so only the view position matters;
 //! `bind` must match the instruction's word to a colour first. Trains the non-CoT branch on the
@@ -54,20 +56,42 @@ fn put(w: &mut StoreWriter, img: &RgbImage) -> Result<ImageRef> {
     w.put_image(img, "synthetic")
 }
 
-fn write_store(dir: &Path, n: usize, seed: u64, bind: bool) -> Result<()> {
+/// Which skill a probe store asks for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Probe {
+    /// Turn towards the one view with a square (always the same object).
+    Side,
+    /// Turn towards the view whose square has the colour of the named object.
+    Bind,
+    /// Turn towards the view with the one fixed object among other objects.
+    Colour,
+    /// Turn to the side the named object's index gives; no squares.
+    Word,
+}
+
+fn write_store(dir: &Path, n: usize, seed: u64, probe: Probe) -> Result<()> {
+    let named = matches!(probe, Probe::Bind | Probe::Word);
+    let distractors = matches!(probe, Probe::Bind | Probe::Colour);
     let manifest = Manifest::synthetic(112, seed);
     let mut w = StoreWriter::create_or_resume(dir, manifest)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut samples = Vec::with_capacity(n);
     for i in 0..n {
         let side = rng.random_range(0..3usize);
-        let target = if bind { rng.random_range(0..6) } else { 0 };
+        let target = if named { rng.random_range(0..6) } else { 0 };
+        let side = if probe == Probe::Word {
+            target % 3
+        } else {
+            side
+        };
         let mut others: Vec<usize> = (0..6).filter(|&o| o != target).collect();
         let mut current = Vec::with_capacity(3);
         for k in 0..3 {
-            let object = if k == side {
+            let object = if probe == Probe::Word {
+                None
+            } else if k == side {
                 Some(target)
-            } else if bind {
+            } else if distractors {
                 Some(others.remove(rng.random_range(0..others.len())))
             } else {
                 None
@@ -106,16 +130,22 @@ fn write_store(dir: &Path, n: usize, seed: u64, bind: bool) -> Result<()> {
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let out = PathBuf::from(args.get(1).context(
-        "usage: OUT_DIR [bind|side] [STEPS] [IMAGE_SIDE] [vision|novision] [TRAIN_SAMPLES]",
+        "usage: OUT_DIR [bind|side|colour|word] [STEPS] [IMAGE_SIDE] [vision|novision] [TRAIN_SAMPLES]",
     )?);
-    let bind = args.get(2).map(|s| s == "bind").unwrap_or(true);
+    let probe = match args.get(2).map(String::as_str) {
+        None | Some("bind") => Probe::Bind,
+        Some("side") => Probe::Side,
+        Some("colour") => Probe::Colour,
+        Some("word") => Probe::Word,
+        Some(other) => anyhow::bail!("probe {other:?} is not one of bind, side, colour, word"),
+    };
     let steps: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(1000);
     let image_side: usize = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(56);
     let lora_vision = args.get(5).is_some_and(|s| s == "vision");
     let train_samples: usize = args.get(6).map(|s| s.parse()).transpose()?.unwrap_or(2000);
     let (train_dir, test_dir) = (out.join("train_store"), out.join("test_store"));
-    write_store(&train_dir, train_samples, 1, bind)?;
-    write_store(&test_dir, 300, 2, bind)?;
+    write_store(&train_dir, train_samples, 1, probe)?;
+    write_store(&test_dir, 300, 2, probe)?;
     let cfg = TrainConfig {
         model: ModelSpec {
             image_side,
@@ -153,7 +183,7 @@ fn main() -> Result<()> {
     println!(
         "{} steps on {train_samples} samples, image side {image_side}, lora_vision {lora_vision}, {}: held-out first-action accuracy {:.3} (chance 0.333), loss {:.3} -> {:.3}",
         steps,
-        if bind { "bind" } else { "side" },
+        format!("{probe:?}").to_lowercase(),
         right as f64 / store.len() as f64,
         report.initial_loss,
         report.final_loss
