@@ -77,7 +77,8 @@ pub const BUILTIN_BASE: [(&str, &[u8]); 5] = [
 /// The help text of the `--base` flags.
 pub const BASE_HELP: &str = "The base the policy is fine-tuned from: `none` (the random-init \
     tiny model), `builtin` (the perception base built into this binary, assets/perception_base/, \
-    written to OUT/perception_base; it did not beat `none` on the validation dataset, \
+    written to OUT/perception_base; navigation steps in 1000 other houses: 14.9 against \
+    12.6 for `none` on the validation dataset, one run each, intervals overlapping, \
     docs/EXPERIMENTS.md) or a `fantasyvln pretrain` output (`P/base`)";
 
 /// The `--base` value: `builtin` (the shipped perception base, written into
