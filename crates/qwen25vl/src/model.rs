@@ -289,7 +289,16 @@ impl Qwen25VL {
         )?;
         let l = h.dim(1)?;
         let last = h.narrow(1, l - 1, 1)?.squeeze(1)?;
-        Ok(self.lm_head.forward(&last)?.squeeze(0)?)
+        // One row over the whole vocabulary: a memory-bound product, split over the threads
+        // by column blocks on CPU f32.
+        let logits = crate::kernels::linear_residual(
+            &self.lm_head,
+            &last,
+            None,
+            ForwardMode::Inference,
+            || self.lm_head.forward(&last),
+        )?;
+        Ok(logits.squeeze(0)?)
     }
 
     /// Logits `[vocab]` from hidden states of one position.

@@ -340,22 +340,16 @@ impl DecoderLayer {
         mode: ForwardMode,
     ) -> Result<Tensor> {
         let n = ops::rms_norm(x, &self.input_layernorm, eps, mode)?;
-        let a = self.self_attn.forward_spans(&n, rope, spans, mode)?;
-        let x = (x + a)?;
+        let x = self.self_attn.forward_spans(&n, x, rope, spans, mode)?;
         self.mlp_residual(&x, eps, mode)
     }
 
     fn mlp_residual(&self, x: &Tensor, eps: f64, mode: ForwardMode) -> Result<Tensor> {
         let n = ops::rms_norm(x, &self.post_attention_layernorm, eps, mode)?;
-        let g = ops::linear_in(&self.mlp.gate_proj, &n, mode)?;
-        let u = ops::linear_in(&self.mlp.up_proj, &n, mode)?;
-        let gu = if crate::fused::enabled(&g) {
-            crate::fused::swiglu(&g, &u)?
-        } else {
-            (g.silu()? * u)?
-        };
-        let m = ops::linear_in(&self.mlp.down_proj, &gu, mode)?;
-        Ok((x + m)?)
+        let gu = crate::vision::swiglu(&self.mlp.gate_proj, &self.mlp.up_proj, &n, mode, |l| {
+            lin(l, &n, None, mode)
+        })?;
+        lin(&self.mlp.down_proj, &gu, Some(x), mode)
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -370,10 +364,23 @@ impl DecoderLayer {
         mode: ForwardMode,
     ) -> Result<Tensor> {
         let n = ops::rms_norm(x, &self.input_layernorm, eps, mode)?;
-        let a = self.self_attn.forward(&n, rope, mask, idx, cache, mode)?;
-        let x = (x + a)?;
+        let x = self
+            .self_attn
+            .forward(&n, x, rope, mask, idx, cache, mode)?;
         self.mlp_residual(&x, eps, mode)
     }
+}
+
+/// `residual + l(x)` (or `l(x)`): the bias and residual fused into the product in inference
+/// on CPU f32 ([`crate::kernels::linear_infer`]), [`ops::linear_in`] elsewhere.
+fn lin(l: &LoraLinear, x: &Tensor, residual: Option<&Tensor>, mode: ForwardMode) -> Result<Tensor> {
+    Ok(crate::kernels::linear_residual(
+        l,
+        x,
+        residual,
+        mode,
+        || ops::linear_in(l, x, mode),
+    )?)
 }
 
 impl Attention {
@@ -389,9 +396,9 @@ impl Attention {
         if crate::fused::enabled(x) {
             // One node each: the projection, then rotation and transpose to (b, heads, l, hd)
             // (in inference too: no temporaries for the rotation's halves).
-            let q = ops::linear_in(&self.q_proj, x, mode)?;
-            let k = ops::linear_in(&self.k_proj, x, mode)?;
-            let v = ops::linear_in(&self.v_proj, x, mode)?;
+            let q = lin(&self.q_proj, x, None, mode)?;
+            let k = lin(&self.k_proj, x, None, mode)?;
+            let v = lin(&self.v_proj, x, None, mode)?;
             return Ok((
                 crate::fused::rope_heads(&q, nh, &rope.cos, &rope.sin)?,
                 crate::fused::rope_heads(&k, nkv, &rope.cos, &rope.sin)?,
@@ -426,10 +433,12 @@ impl Attention {
         Ok((q, k, v))
     }
 
-    /// Attention restricted to `spans`, through the fused op where the device allows.
+    /// `residual` plus the attention restricted to `spans`, through the fused op where the
+    /// device allows.
     fn forward_spans(
         &self,
         x: &Tensor,
+        residual: &Tensor,
         rope: &RopeTables,
         spans: &AttnSpans,
         mode: ForwardMode,
@@ -437,7 +446,7 @@ impl Attention {
         let (q, k, v) = self.project(x, rope, mode)?;
         let scale = 1.0 / (self.head_dim as f64).sqrt();
         let o = attention::attention_merged(&q, &k, &v, spans, scale)?;
-        Ok(ops::linear_in(&self.o_proj, &o, mode)?)
+        lin(&self.o_proj, &o, Some(residual), mode)
     }
 
     /// Causal attention of `q` `(b, nh, l, hd)` over `k`, `v` `(b, nkv, past + l, hd)` in query
@@ -482,10 +491,12 @@ impl Attention {
         Ok(Tensor::cat(&outs, 3)?.reshape((b, nh, l, hd))?)
     }
 
+    /// `residual` plus the attention of `x` (after the cached keys, if any).
     #[allow(clippy::too_many_arguments)]
     fn forward(
         &self,
         x: &Tensor,
+        residual: &Tensor,
         rope: &RopeTables,
         mask: LayerMask,
         idx: usize,
@@ -501,7 +512,7 @@ impl Attention {
         };
         if let Some(spans) = mask.spans {
             let o = attention::attention_merged(&q, &k, &v, spans, 1.0 / (hd as f64).sqrt())?;
-            return Ok(ops::linear_in(&self.o_proj, &o, mode)?);
+            return lin(&self.o_proj, &o, Some(residual), mode);
         }
         let (mask, chunk) = (mask.mask, mask.chunk);
         let lk = k.dim(2)?;
@@ -509,7 +520,7 @@ impl Attention {
         if let Some(c) = chunk {
             let o = self.chunked_causal(&q, &k, &v, c, 1.0 / (hd as f64).sqrt(), x.dtype())?;
             let o = o.transpose(1, 2)?.reshape((b, l, nh * hd))?;
-            return Ok(ops::linear(&self.o_proj, &o)?);
+            return Ok((residual + ops::linear(&self.o_proj, &o)?)?);
         }
         // GQA without repeat_kv: fold the query heads of one kv group into the row dimension.
         let qg = q.reshape((b, nkv, rep * l, hd))?;
@@ -535,6 +546,6 @@ impl Attention {
             .reshape((b, nh, l, hd))?
             .transpose(1, 2)?
             .reshape((b, l, nh * hd))?;
-        Ok(ops::linear_in(&self.o_proj, &o, mode)?)
+        Ok((residual + ops::linear_in(&self.o_proj, &o, mode)?)?)
     }
 }

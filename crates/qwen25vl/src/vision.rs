@@ -280,7 +280,7 @@ impl VisionModel {
         let unit = self.cfg.merge_unit();
         let dtype = self.patch_embed.weight.dtype();
         let x = pixel_values.to_dtype(dtype)?;
-        let x = self.patch_embed.forward(&x)?; // (seq, hid)
+        let x = lin(&self.patch_embed, &x, None, mode)?; // (seq, hid)
         let seq = x.dim(0)?;
         let layout = window_layout(grids, &self.cfg);
         // Patch permutation at merge-unit granularity.
@@ -317,20 +317,26 @@ impl VisionModel {
         let pos = rot_pos_ids(grids, self.cfg.spatial_merge_size);
         let nf = self.inv_freq.len();
         let hd = self.cfg.head_dim();
+        // cos/sin of `c * f` for every coordinate value `c` (rows and columns share them):
+        // a few hundred values instead of four per patch, frequency and half.
+        let side = pos.iter().map(|&(h, w)| h.max(w) + 1).max().unwrap_or(0);
+        let table = |trig: fn(f32) -> f32| -> Vec<f32> {
+            (0..side)
+                .flat_map(|c| self.inv_freq.iter().map(move |&f| trig(c as f32 * f)))
+                .collect()
+        };
+        let (tc, ts) = (table(f32::cos), table(f32::sin));
         let mut cos = vec![0f32; perm.len() * hd];
         let mut sin = vec![0f32; perm.len() * hd];
         for (row, &p) in perm.iter().enumerate() {
             let (ph, pw) = pos[p as usize];
+            let (h, w) = (ph * nf..(ph + 1) * nf, pw * nf..(pw + 1) * nf);
             for half in 0..2 {
-                for (j, &f) in self.inv_freq.iter().enumerate() {
-                    let fh = ph as f32 * f;
-                    let fw = pw as f32 * f;
-                    let base = row * hd + half * 2 * nf;
-                    cos[base + j] = fh.cos();
-                    sin[base + j] = fh.sin();
-                    cos[base + nf + j] = fw.cos();
-                    sin[base + nf + j] = fw.sin();
-                }
+                let base = row * hd + half * 2 * nf;
+                cos[base..base + nf].copy_from_slice(&tc[h.clone()]);
+                sin[base..base + nf].copy_from_slice(&ts[h.clone()]);
+                cos[base + nf..base + 2 * nf].copy_from_slice(&tc[w.clone()]);
+                sin[base + nf..base + 2 * nf].copy_from_slice(&ts[w.clone()]);
             }
         }
         Ok((
@@ -367,47 +373,83 @@ impl VisionBlock {
         mode: ForwardMode,
     ) -> Result<Tensor> {
         let n = ops::rms_norm(x, &self.norm1, EPS, mode)?;
-        let a = match &segs.spans {
-            Some(spans) => self.attn.forward_fused(&n, cos, sin, spans)?,
-            None => self.attn.forward(&n, cos, sin, segs.cu, mode)?,
+        let x = match &segs.spans {
+            Some(spans) => self.attn.forward_fused(&n, x, cos, sin, spans, mode)?,
+            None => (x + self.attn.forward(&n, cos, sin, segs.cu, mode)?)?,
         };
-        let x = (x + a)?;
         let n = ops::rms_norm(&x, &self.norm2, EPS, mode)?;
-        let (g, u) = (
-            self.mlp.gate_proj.forward(&n)?,
-            self.mlp.up_proj.forward(&n)?,
-        );
-        let gu = if crate::fused::enabled(&g) {
-            crate::fused::swiglu(&g, &u)?
-        } else {
-            (g.silu()? * u)?
-        };
-        let m = self.mlp.down_proj.forward(&gu)?;
-        Ok((x + m)?)
+        let gu = swiglu(&self.mlp.gate_proj, &self.mlp.up_proj, &n, mode, |l| {
+            lin(l, &n, None, mode)
+        })?;
+        lin(&self.mlp.down_proj, &gu, Some(&x), mode)
     }
 }
 
+/// `silu(gate(x)) * up(x)`: in inference on CPU f32 as [`crate::kernels::swiglu_infer`], the
+/// fused op or the composed ones on `project(gate)`, `project(up)` elsewhere.
+pub(crate) fn swiglu(
+    gate: &LoraLinear,
+    up: &LoraLinear,
+    x: &Tensor,
+    mode: ForwardMode,
+    project: impl Fn(&LoraLinear) -> Result<Tensor>,
+) -> Result<Tensor> {
+    if mode == ForwardMode::Inference && crate::fused::enabled(x) {
+        if let Some(y) = crate::kernels::swiglu_infer(gate, up, x)? {
+            return Ok(y);
+        }
+    }
+    let (g, u) = (project(gate)?, project(up)?);
+    Ok(if crate::fused::enabled(&g) {
+        crate::fused::swiglu(&g, &u)?
+    } else {
+        (g.silu()? * u)?
+    })
+}
+
+/// `residual + l(x)` (or `l(x)`): the bias and residual fused into the product in inference
+/// on CPU f32 ([`crate::kernels::linear_infer`]), [`LoraLinear::forward`] elsewhere.
+fn lin(l: &LoraLinear, x: &Tensor, residual: Option<&Tensor>, mode: ForwardMode) -> Result<Tensor> {
+    Ok(crate::kernels::linear_residual(
+        l,
+        x,
+        residual,
+        mode,
+        || l.forward(x),
+    )?)
+}
+
 impl VisionAttention {
-    /// The attention on CPU f32: RoPE with the head split and the window attention as the fused
-    /// ops (no score matrix per window, no per-window copies), the heads merged back in one node.
+    /// `residual` plus the attention on CPU f32: RoPE with the head split and the window
+    /// attention as the fused ops (no score matrix per window, no per-window copies), the heads
+    /// merged back in one node.
     fn forward_fused(
         &self,
         x: &Tensor,
+        residual: &Tensor,
         cos: &Tensor,
         sin: &Tensor,
         spans: &AttnSpans,
+        mode: ForwardMode,
     ) -> Result<Tensor> {
         let (seq, hid) = x.dims2()?;
         let nh = self.num_heads;
         let hd = hid / nh;
-        let qkv = self.qkv.forward(x)?.unsqueeze(0)?; // (1, seq, 3 * hid)
+        if mode == ForwardMode::Inference {
+            // One pass from the product's rows to the rotated heads (no copies of the parts).
+            let qkv = lin(&self.qkv, x, None, mode)?;
+            let [q, k, v] = crate::kernels::qkv_heads(&qkv, nh, cos, sin)?;
+            let o = attention::attention_merged(&q, &k, &v, spans, 1.0 / (hd as f64).sqrt())?;
+            return lin(&self.proj, &o.squeeze(0)?, Some(residual), mode);
+        }
+        let qkv = lin(&self.qkv, x, None, mode)?.unsqueeze(0)?; // (1, seq, 3 * hid)
         let (cos, sin) = (cos.reshape((1, seq, hd))?, sin.reshape((1, seq, hd))?);
         let part = |i: usize| qkv.narrow(2, i * hid, hid);
         let q = crate::fused::rope_heads(&part(0)?, nh, &cos, &sin)?;
         let k = crate::fused::rope_heads(&part(1)?, nh, &cos, &sin)?;
         let v = crate::fused::split_heads(&part(2)?, nh)?;
         let o = attention::attention_merged(&q, &k, &v, spans, 1.0 / (hd as f64).sqrt())?;
-        Ok(self.proj.forward(&o.squeeze(0)?)?)
+        lin(&self.proj, &o.squeeze(0)?, Some(residual), mode)
     }
 
     fn forward(
@@ -469,8 +511,8 @@ impl PatchMerger {
     fn forward(&self, x: &Tensor, unit: usize, mode: ForwardMode) -> Result<Tensor> {
         let (seq, hid) = x.dims2()?;
         let x = ops::rms_norm(x, &self.ln_q, EPS, mode)?.reshape((seq / unit, hid * unit))?;
-        let x = self.mlp0.forward(&x)?.gelu_erf()?;
-        Ok(self.mlp2.forward(&x)?)
+        let x = lin(&self.mlp0, &x, None, mode)?.gelu_erf()?;
+        lin(&self.mlp2, &x, None, mode)
     }
 }
 
