@@ -1,13 +1,14 @@
 //! Can the tiny policy learn on which side a named object is? A synthetic probe of the skill
 //! the arena's first actions need, with nothing else to learn:
-//! `cargo run --release -p umcot --example side_binding -- OUT_DIR [bind|side|colour|word] [STEPS] [IMAGE_SIDE]
+//! `cargo run --release -p umcot --example side_binding -- OUT_DIR [bind|side|colour|word|hue] [STEPS] [IMAGE_SIDE]
 //! [vision|novision] [TRAIN_SAMPLES]` (`vision`: LoRA on the vision tower too, `model.lora_vision`;
 //! `TRAIN_SAMPLES` defaults to 2000).
 //!
 //! Each sample's three views are a grey, noisy room; one view holds a square of the named
 //! object's colour, and in `bind` and `colour` the other two hold squares of other objects'
 //! colours (`colour` always names the same object: a fixed colour to find among others; `word`
-//! shows no squares and puts the side in the word: object i is on side i mod 3). The
+//! shows no squares and puts the side in the word: object i is on side i mod 3; `hue` shows one
+//! square of a random object in a random view and puts the side in its colour, i mod 3). The
 //! chunk turns towards the named object (left, left, forward ... / right, right, forward ... /
 //! forward x5). `side` always names the same object, so only the view position matters;
 //! `bind` must match the instruction's word to a colour first. Trains the non-CoT branch on the
@@ -67,10 +68,12 @@ enum Probe {
     Colour,
     /// Turn to the side the named object's index gives; no squares.
     Word,
+    /// Turn to the side the one square's object index gives, wherever the square is.
+    Hue,
 }
 
 fn write_store(dir: &Path, n: usize, seed: u64, probe: Probe) -> Result<()> {
-    let named = matches!(probe, Probe::Bind | Probe::Word);
+    let named = matches!(probe, Probe::Bind | Probe::Word | Probe::Hue);
     let distractors = matches!(probe, Probe::Bind | Probe::Colour);
     let manifest = Manifest::synthetic(112, seed);
     let mut w = StoreWriter::create_or_resume(dir, manifest)?;
@@ -79,7 +82,9 @@ fn write_store(dir: &Path, n: usize, seed: u64, probe: Probe) -> Result<()> {
     for i in 0..n {
         let side = rng.random_range(0..3usize);
         let target = if named { rng.random_range(0..6) } else { 0 };
-        let side = if probe == Probe::Word {
+        // Where the named object's square is (`Hue`: anywhere) and where the chunk turns.
+        let square = side;
+        let side = if matches!(probe, Probe::Word | Probe::Hue) {
             target % 3
         } else {
             side
@@ -89,7 +94,7 @@ fn write_store(dir: &Path, n: usize, seed: u64, probe: Probe) -> Result<()> {
         for k in 0..3 {
             let object = if probe == Probe::Word {
                 None
-            } else if k == side {
+            } else if k == square {
                 Some(target)
             } else if distractors {
                 Some(others.remove(rng.random_range(0..others.len())))
@@ -130,14 +135,15 @@ fn write_store(dir: &Path, n: usize, seed: u64, probe: Probe) -> Result<()> {
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let out = PathBuf::from(args.get(1).context(
-        "usage: OUT_DIR [bind|side|colour|word] [STEPS] [IMAGE_SIDE] [vision|novision] [TRAIN_SAMPLES]",
+        "usage: OUT_DIR [bind|side|colour|word|hue] [STEPS] [IMAGE_SIDE] [vision|novision] [TRAIN_SAMPLES]",
     )?);
     let probe = match args.get(2).map(String::as_str) {
         None | Some("bind") => Probe::Bind,
         Some("side") => Probe::Side,
         Some("colour") => Probe::Colour,
         Some("word") => Probe::Word,
-        Some(other) => anyhow::bail!("probe {other:?} is not one of bind, side, colour, word"),
+        Some("hue") => Probe::Hue,
+        Some(other) => anyhow::bail!("probe {other:?} is not one of bind, side, colour, word, hue"),
     };
     let steps: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(1000);
     let image_side: usize = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(56);
