@@ -12,7 +12,7 @@
 //! callers keep the composed candle ops, which the tests compare these against.
 
 use crate::kernels::{self, exp_in_place, f32_slice, matmul, with_f32, with_f32s};
-use crate::kernels::{mul_a_b, mul_a_bt, mul_at_b};
+use crate::kernels::{mul_a_b, mul_a_bt, mul_at_b, SyncPtr};
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape};
 use candle_core::{Tensor, D};
 use rayon::prelude::*;
@@ -815,19 +815,6 @@ fn permute_rows(
         }
     });
     out
-}
-
-/// A raw pointer that rayon tasks may share (they write disjoint rows).
-#[derive(Clone, Copy)]
-struct SyncPtr(*mut f32);
-// SAFETY: used only for disjoint writes inside one parallel loop (see `permute_rows`).
-unsafe impl Send for SyncPtr {}
-// SAFETY: as above.
-unsafe impl Sync for SyncPtr {}
-impl SyncPtr {
-    fn get(self) -> *mut f32 {
-        self.0
-    }
 }
 
 impl SplitHeadsOp {

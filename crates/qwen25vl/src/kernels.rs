@@ -82,7 +82,7 @@ pub(crate) fn linear_rows(
         // Column blocks: block c computes dst[:, c0..c1] from rows c0..c1 of W. Each output
         // element is still one dot product over the whole `inp`, as gemm computes it.
         let blocks = out.div_ceil(GEMV_COLS_PER_TASK);
-        let dptr = SendPtr(dst.as_mut_ptr());
+        let dptr = SyncPtr(dst.as_mut_ptr());
         (0..blocks).into_par_iter().for_each(|c| {
             let c0 = c * GEMV_COLS_PER_TASK;
             let nc = GEMV_COLS_PER_TASK.min(out - c0);
@@ -119,15 +119,17 @@ pub(crate) fn linear_rows(
     );
 }
 
-/// A raw pointer that rayon tasks may share (they write disjoint elements).
+/// A raw pointer that rayon tasks may share: each task writes elements no other task touches
+/// (disjoint rows or column blocks of one output).
 #[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
+pub(crate) struct SyncPtr(pub(crate) *mut f32);
 // SAFETY: used only for disjoint writes inside one parallel loop.
-unsafe impl Send for SendPtr {}
+unsafe impl Send for SyncPtr {}
 // SAFETY: as above.
-unsafe impl Sync for SendPtr {}
-impl SendPtr {
-    fn get(self) -> *mut f32 {
+unsafe impl Sync for SyncPtr {}
+impl SyncPtr {
+    /// The pointer (a method, so that closures capture the whole `Sync` wrapper).
+    pub(crate) fn get(self) -> *mut f32 {
         self.0
     }
 }
@@ -242,8 +244,8 @@ fn linear_vec(
         }
     }
     let x = x.contiguous()?;
-    // Inside a rayon task (the vision tower's images side by side) the product runs on the
-    // task's thread: the other threads have tasks of their own.
+    // Inside a rayon task the product runs on the task's thread: the other threads have tasks
+    // of their own.
     let parallel = rayon::current_thread_index().is_none();
     let y = with_f32(&x, "linear input", |xs| -> Result<Vec<f32>> {
         let init = |b: Option<&[f32]>| -> Result<Vec<f32>> {

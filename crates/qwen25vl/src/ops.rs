@@ -177,6 +177,29 @@ pub fn apply_rotary(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
     x.broadcast_mul(cos)? + rotate_half(x)?.broadcast_mul(sin)?
 }
 
+/// `silu(gate(x)) * up(x)`: in inference on CPU f32 as [`crate::kernels::swiglu_infer`], the
+/// fused op or the composed ones on `project(gate)`, `project(up)` elsewhere (`E`: the
+/// caller's error type, so that its projection needs no conversion).
+pub fn swiglu<E: From<candle_core::Error>>(
+    gate: &LoraLinear,
+    up: &LoraLinear,
+    x: &Tensor,
+    mode: ForwardMode,
+    project: impl Fn(&LoraLinear) -> std::result::Result<Tensor, E>,
+) -> std::result::Result<Tensor, E> {
+    if mode == ForwardMode::Inference && crate::fused::enabled(x) {
+        if let Some(y) = crate::kernels::swiglu_infer(gate, up, x)? {
+            return Ok(y);
+        }
+    }
+    let (g, u) = (project(gate)?, project(up)?);
+    Ok(if crate::fused::enabled(&g) {
+        crate::fused::swiglu(&g, &u)?
+    } else {
+        (g.silu()? * u)?
+    })
+}
+
 /// Applies a linear layer to `x` of shape `[..., in]` by flattening the leading dimensions into
 /// one matrix (one gemm instead of a batched broadcast).
 pub fn linear(lin: &LoraLinear, x: &Tensor) -> Result<Tensor> {

@@ -346,7 +346,7 @@ impl DecoderLayer {
 
     fn mlp_residual(&self, x: &Tensor, eps: f64, mode: ForwardMode) -> Result<Tensor> {
         let n = ops::rms_norm(x, &self.post_attention_layernorm, eps, mode)?;
-        let gu = crate::vision::swiglu(&self.mlp.gate_proj, &self.mlp.up_proj, &n, mode, |l| {
+        let gu = ops::swiglu(&self.mlp.gate_proj, &self.mlp.up_proj, &n, mode, |l| {
             lin(l, &n, None, mode)
         })?;
         lin(&self.mlp.down_proj, &gu, Some(x), mode)

@@ -378,33 +378,11 @@ impl VisionBlock {
             None => (x + self.attn.forward(&n, cos, sin, segs.cu, mode)?)?,
         };
         let n = ops::rms_norm(&x, &self.norm2, EPS, mode)?;
-        let gu = swiglu(&self.mlp.gate_proj, &self.mlp.up_proj, &n, mode, |l| {
+        let gu = ops::swiglu(&self.mlp.gate_proj, &self.mlp.up_proj, &n, mode, |l| {
             lin(l, &n, None, mode)
         })?;
         lin(&self.mlp.down_proj, &gu, Some(&x), mode)
     }
-}
-
-/// `silu(gate(x)) * up(x)`: in inference on CPU f32 as [`crate::kernels::swiglu_infer`], the
-/// fused op or the composed ones on `project(gate)`, `project(up)` elsewhere.
-pub(crate) fn swiglu(
-    gate: &LoraLinear,
-    up: &LoraLinear,
-    x: &Tensor,
-    mode: ForwardMode,
-    project: impl Fn(&LoraLinear) -> Result<Tensor>,
-) -> Result<Tensor> {
-    if mode == ForwardMode::Inference && crate::fused::enabled(x) {
-        if let Some(y) = crate::kernels::swiglu_infer(gate, up, x)? {
-            return Ok(y);
-        }
-    }
-    let (g, u) = (project(gate)?, project(up)?);
-    Ok(if crate::fused::enabled(&g) {
-        crate::fused::swiglu(&g, &u)?
-    } else {
-        (g.silu()? * u)?
-    })
 }
 
 /// `residual + l(x)` (or `l(x)`): the bias and residual fused into the product in inference
