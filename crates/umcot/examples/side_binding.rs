@@ -1,6 +1,6 @@
 //! Can the tiny policy learn on which side a named object is? A synthetic probe of the skill
 //! the arena's first actions need, with nothing else to learn:
-//! `cargo run --release -p umcot --example side_binding -- OUT_DIR [bind|side|colour|word|hue] [STEPS] [IMAGE_SIDE]
+//! `cargo run --release -p umcot --example side_binding -- OUT_DIR [bind|side|colour|word|hue|mix] [STEPS] [IMAGE_SIDE]
 //! [vision|novision] [TRAIN_SAMPLES]` (`vision`: LoRA on the vision tower too, `model.lora_vision`;
 //! `TRAIN_SAMPLES` defaults to 2000).
 //!
@@ -10,7 +10,8 @@
 //! shows no squares and puts the side in the word: object i is on side i mod 3; `hue` shows one
 //! square of a random object in a random view and puts the side in its colour, i mod 3). The
 //! chunk turns towards the named object (left, left, forward ... / right, right, forward ... /
-//! forward x5). `side` always names the same object, so only the view position matters;
+//! forward x5). `mix` trains on `word`, `colour` and `bind` samples in turn and holds out on
+//! `bind`. `side` always names the same object, so only the view position matters;
 //! `bind` must match the instruction's word to a colour first. Trains the non-CoT branch on the
 //! training samples, then prints the first-action accuracy on 300 new ones (chance: 1/3).
 
@@ -60,6 +61,9 @@ fn put(w: &mut StoreWriter, img: &RgbImage) -> Result<ImageRef> {
 /// Which skill a probe store asks for.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Probe {
+    /// Training samples cycle through `word`, `colour` and `bind` (a mixture of the two halves
+    /// and their composition); held out on `bind`.
+    Mix,
     /// Turn towards the one view with a square (always the same object).
     Side,
     /// Turn towards the view whose square has the colour of the named object.
@@ -73,13 +77,17 @@ enum Probe {
 }
 
 fn write_store(dir: &Path, n: usize, seed: u64, probe: Probe) -> Result<()> {
-    let named = matches!(probe, Probe::Bind | Probe::Word | Probe::Hue);
-    let distractors = matches!(probe, Probe::Bind | Probe::Colour);
     let manifest = Manifest::synthetic(112, seed);
     let mut w = StoreWriter::create_or_resume(dir, manifest)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut samples = Vec::with_capacity(n);
     for i in 0..n {
+        let probe = match probe {
+            Probe::Mix => [Probe::Word, Probe::Colour, Probe::Bind][i % 3],
+            other => other,
+        };
+        let named = matches!(probe, Probe::Bind | Probe::Word | Probe::Hue);
+        let distractors = matches!(probe, Probe::Bind | Probe::Colour);
         let side = rng.random_range(0..3usize);
         let target = if named { rng.random_range(0..6) } else { 0 };
         // Where the named object's square is (`Hue`: anywhere) and where the chunk turns.
@@ -135,7 +143,7 @@ fn write_store(dir: &Path, n: usize, seed: u64, probe: Probe) -> Result<()> {
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let out = PathBuf::from(args.get(1).context(
-        "usage: OUT_DIR [bind|side|colour|word|hue] [STEPS] [IMAGE_SIDE] [vision|novision] [TRAIN_SAMPLES]",
+        "usage: OUT_DIR [bind|side|colour|word|hue|mix] [STEPS] [IMAGE_SIDE] [vision|novision] [TRAIN_SAMPLES]",
     )?);
     let probe = match args.get(2).map(String::as_str) {
         None | Some("bind") => Probe::Bind,
@@ -143,7 +151,10 @@ fn main() -> Result<()> {
         Some("colour") => Probe::Colour,
         Some("word") => Probe::Word,
         Some("hue") => Probe::Hue,
-        Some(other) => anyhow::bail!("probe {other:?} is not one of bind, side, colour, word, hue"),
+        Some("mix") => Probe::Mix,
+        Some(other) => {
+            anyhow::bail!("probe {other:?} is not one of bind, side, colour, word, hue, mix")
+        }
     };
     let steps: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(1000);
     let image_side: usize = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(56);
@@ -151,7 +162,12 @@ fn main() -> Result<()> {
     let train_samples: usize = args.get(6).map(|s| s.parse()).transpose()?.unwrap_or(2000);
     let (train_dir, test_dir) = (out.join("train_store"), out.join("test_store"));
     write_store(&train_dir, train_samples, 1, probe)?;
-    write_store(&test_dir, 300, 2, probe)?;
+    let held_out = if probe == Probe::Mix {
+        Probe::Bind
+    } else {
+        probe
+    };
+    write_store(&test_dir, 300, 2, held_out)?;
     let cfg = TrainConfig {
         model: ModelSpec {
             image_side,

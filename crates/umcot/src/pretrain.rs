@@ -155,6 +155,13 @@ pub enum LocateForm {
     /// first actions from the pose towards the current target ([`ViewSample::expert`]). The
     /// navigation step itself, in as many houses and poses as the source draws.
     Act,
+    /// Every question at once: the description, "where is" in the short and in the mission
+    /// form, and the navigation step of [`LocateForm::Act`]. The step's two halves (finding a
+    /// named object among the views, reading the target out of the mission) beside their
+    /// composition: the `side_binding` probe learns the composition from such a mixture
+    /// (0.527 held out after 2000 iterations) and not from the composition alone (0.35).
+    /// The held-out "where is" scores pool both forms.
+    Mix,
 }
 
 impl std::str::FromStr for LocateForm {
@@ -164,7 +171,8 @@ impl std::str::FromStr for LocateForm {
             "short" => Ok(LocateForm::Short),
             "mission" => Ok(LocateForm::Mission),
             "act" => Ok(LocateForm::Act),
-            other => anyhow::bail!("locate form {other:?} is not one of short, mission, act"),
+            "mix" => Ok(LocateForm::Mix),
+            other => anyhow::bail!("locate form {other:?} is not one of short, mission, act, mix"),
         }
     }
 }
@@ -272,6 +280,17 @@ pub fn questions(
     form: LocateForm,
     rng: &mut ChaCha8Rng,
 ) -> Vec<Question> {
+    if form == LocateForm::Mix {
+        let of_kind = |form, kind, rng: &mut ChaCha8Rng| {
+            questions(s, categories, form, rng)
+                .into_iter()
+                .filter(move |q| q.kind == kind)
+        };
+        let mut out = questions(s, categories, LocateForm::Short, rng);
+        out.extend(of_kind(LocateForm::Mission, Kind::Locate, rng));
+        out.extend(of_kind(LocateForm::Act, Kind::Act, rng));
+        return out;
+    }
     let describe = SIDES
         .iter()
         .zip(&s.seen)
@@ -384,7 +403,7 @@ fn locate_prompt(
 ) -> String {
     match form {
         LocateForm::Short => format!("{VIEWS_LINE}\nWhere is the {target}?"),
-        LocateForm::Mission | LocateForm::Act => {
+        LocateForm::Mission | LocateForm::Act | LocateForm::Mix => {
             let others: Vec<&String> = categories.iter().filter(|c| *c != target).collect();
             let other = match others.len() {
                 0 => target,
@@ -989,5 +1008,39 @@ mod tests {
         );
         assert_eq!(qs.len(), 1);
         assert_eq!(qs[0].kind, Kind::Describe);
+    }
+
+    /// The mix form asks every question of a pose: the description, "where is" after the views
+    /// and inside the mission, and the navigation step.
+    #[test]
+    fn mix_questions_ask_every_form() {
+        let s = ViewSample {
+            views: Default::default(),
+            seen: [vec![seen("bed", 300, 2.26)], vec![], vec![]],
+            expert: vec![ExpertChunk {
+                category: "bed".into(),
+                actions: vec![Action::TurnLeft, Action::Stop],
+            }],
+        };
+        let cats = vec!["bed".to_string(), "couch".to_string()];
+        let qs = questions(
+            &s,
+            &cats,
+            LocateForm::Mix,
+            &mut ChaCha8Rng::seed_from_u64(5),
+        );
+        let kinds: Vec<Kind> = qs.iter().map(|q| q.kind).collect();
+        assert_eq!(
+            kinds,
+            [Kind::Describe, Kind::Locate, Kind::Locate, Kind::Act]
+        );
+        assert!(qs[1].prompt.ends_with("?") && qs[1].prompt.starts_with(VIEWS_LINE));
+        assert!(qs[2].prompt.contains("# Your mission is: "));
+        assert!(qs[3].prompt.contains("# Your mission is: "));
+        assert_eq!(
+            "mix".parse::<LocateForm>().unwrap(),
+            LocateForm::Mix,
+            "the CLI spelling"
+        );
     }
 }

@@ -48,8 +48,9 @@ pub struct Args {
     #[arg(long, default_value_t = PretrainConfig::default().checkpoint_every, value_parser = super::flags::period)]
     checkpoint_every: usize,
     /// How "where is" is asked: `short` (right after the views), `mission` (inside the
-    /// navigation prompt, about the current target of a two-target mission) or `act` (that
-    /// prompt answered with the expert's first actions towards the target).
+    /// navigation prompt, about the current target of a two-target mission), `act` (that
+    /// prompt answered with the expert's first actions towards the target) or `mix` (all of
+    /// them, each pose asked every question).
     #[arg(long, default_value = "short")]
     locate_form: umcot::pretrain::LocateForm,
     /// Print the final report as JSON.
