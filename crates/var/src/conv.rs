@@ -1,13 +1,21 @@
-//! 2-D convolution that runs inference on the CPU as im2col + one gemm per image.
+//! 2-D convolution that runs inference on the CPU as im2col + gemm, a block of output rows at a
+//! time.
 //!
 //! candle 0.11's CPU `conv2d` is a direct loop nest (no im2col), which made VQ-VAE encoding 3x
 //! slower than PyTorch. Inference (no gradient tracked through the weights or the input) on a
-//! CPU f32 tensor unrolls each image's patches into a `[C * K * K, OH * OW]` matrix (one row
-//! per kernel tap) and multiplies the weights with it straight into the NCHW output; everything
-//! else (training the domain tokenizer, other devices) keeps candle's op, which has a backward.
+//! CPU f32 tensor unrolls a block of output rows' patches into a `[C * K * K, rows * OW]`
+//! matrix (one row per kernel tap, sized to stay in the core's L2 cache) and multiplies the
+//! weights with it straight into the NCHW output. The zero padding of `Downsample`, the
+//! residual add after a block and the phi mix of the quantizer are folded into the same pass
+//! ([`Conv2d::forward_padded`], [`Conv2d::forward_add`], [`Conv2d::forward_mix`]). Everything
+//! else (training the domain tokenizer, other devices) keeps candle's ops, which have a
+//! backward.
 
-use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
+use crate::threads;
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Module, Result, Shape, Tensor};
 use rayon::prelude::*;
+use std::cell::RefCell;
+use std::mem::MaybeUninit;
 
 /// A convolution with its stride and padding (state-dict keys `weight`, `bias`).
 #[derive(Clone, Debug)]
@@ -15,6 +23,31 @@ pub struct Conv2d {
     inner: candle_nn::Conv2d,
     stride: usize,
     padding: usize,
+}
+
+/// Zero padding added around a convolution's input, on top of the convolution's own.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Padding {
+    /// Rows above.
+    pub top: usize,
+    /// Rows below.
+    pub bottom: usize,
+    /// Columns on the left.
+    pub left: usize,
+    /// Columns on the right.
+    pub right: usize,
+}
+
+/// What happens to each block of the output after its product (while it is in cache).
+#[derive(Clone, Copy, Debug)]
+enum Epilogue {
+    /// Nothing: `bias + W · cols`.
+    None,
+    /// `+ residual` (the op's third input, shaped like the output).
+    Add,
+    /// `x * keep + out * ratio`, with `x` the input (the quantizer's phi; same shape as the
+    /// output).
+    Mix { keep: f32, ratio: f32 },
 }
 
 impl Conv2d {
@@ -38,21 +71,81 @@ impl Conv2d {
             && cfg.groups == 1
             && !x.track_op()
             && !w.track_op()
+            && self.inner.bias().is_none_or(|b| !b.track_op())
     }
 
-    fn im2col_forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// `conv(x) + residual` (the residual blocks' and attention's skip connections), the add
+    /// done on each output block right after its product.
+    pub fn forward_add(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
+        if let Some(y) = self.fused(x, Padding::default(), Epilogue::None, Some(residual))? {
+            return Ok(y);
+        }
+        self.forward(x)? + residual
+    }
+
+    /// The convolution of `x` padded with zeros by `pad` (`Downsample`'s right and bottom
+    /// row), without materialising the padded input on the fast path.
+    pub fn forward_padded(&self, x: &Tensor, pad: Padding) -> Result<Tensor> {
+        if let Some(y) = self.fused(x, pad, Epilogue::None, None)? {
+            return Ok(y);
+        }
+        let x = x
+            .pad_with_zeros(3, pad.left, pad.right)?
+            .pad_with_zeros(2, pad.top, pad.bottom)?;
+        self.inner.forward(&x)
+    }
+
+    /// `x * keep + conv(x) * ratio` (the quantizer's `Phi`), mixed on each output block right
+    /// after its product; the convolution must keep the input's shape.
+    pub fn forward_mix(&self, x: &Tensor, keep: f64, ratio: f64) -> Result<Tensor> {
+        let epi = Epilogue::Mix {
+            keep: keep as f32,
+            ratio: ratio as f32,
+        };
+        if let Some(y) = self.fused(x, Padding::default(), epi, None)? {
+            return Ok(y);
+        }
+        (x * keep)? + (self.forward(x)? * ratio)?
+    }
+
+    /// The fast path (`None` where it does not apply: the caller runs candle's ops).
+    fn fused(
+        &self,
+        x: &Tensor,
+        pad: Padding,
+        epilogue: Epilogue,
+        residual: Option<&Tensor>,
+    ) -> Result<Option<Tensor>> {
+        if !self.fast_path(x) {
+            return Ok(None);
+        }
         let w = self.inner.weight();
         let (oc, c, kh, kw) = w.dims4()?;
         let (n, xc, h, wd) = x.dims4()?;
         if xc != c || kh != kw {
-            return self.inner.forward(x);
+            return Ok(None);
         }
         let (k, s, p) = (kh, self.stride, self.padding);
-        if h + 2 * p < k || wd + 2 * p < k {
-            return self.inner.forward(x);
+        let (ph, pw) = (
+            h + 2 * p + pad.top + pad.bottom,
+            wd + 2 * p + pad.left + pad.right,
+        );
+        if ph < k || pw < k {
+            return Ok(None);
         }
-        let oh = (h + 2 * p - k) / s + 1;
-        let ow = (wd + 2 * p - k) / s + 1;
+        let (oh, ow) = ((ph - k) / s + 1, (pw - k) / s + 1);
+        if matches!(epilogue, Epilogue::Mix { .. }) && (oc != c || oh != h || ow != wd) {
+            candle_core::bail!("conv mix: the convolution changes the shape");
+        }
+        if let Some(r) = residual {
+            let ok = r.device().is_cpu()
+                && r.dtype() == DType::F32
+                && !r.track_op()
+                && r.dims() == [n, oc, oh, ow];
+            if !ok {
+                return Ok(None);
+            }
+        }
         let op = ConvOp {
             geom: Geometry {
                 c,
@@ -60,7 +153,8 @@ impl Conv2d {
                 w: wd,
                 k,
                 s,
-                p,
+                top: p + pad.top,
+                left: p + pad.left,
                 oh,
                 ow,
             },
@@ -69,19 +163,26 @@ impl Conv2d {
                 Some(b) => Some(b.to_vec1()?),
                 None => None,
             },
+            epilogue: if residual.is_some() {
+                Epilogue::Add
+            } else {
+                epilogue
+            },
         };
-        x.contiguous()?
-            .apply_op2_no_bwd(&w.contiguous()?, &op)?
-            .reshape((n, oc, oh, ow))
+        let (x, w) = (x.contiguous()?, w.contiguous()?);
+        let y = match residual {
+            Some(r) => x.apply_op3_no_bwd(&w, &r.contiguous()?, &op)?,
+            None => x.apply_op2_no_bwd(&w, &op)?,
+        };
+        Ok(Some(y.reshape((n, oc, oh, ow))?))
     }
 }
 
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if self.fast_path(x) {
-            self.im2col_forward(x)
-        } else {
-            self.inner.forward(x)
+        match self.fused(x, Padding::default(), Epilogue::None, None)? {
+            Some(y) => Ok(y),
+            None => self.inner.forward(x),
         }
     }
 }
@@ -98,12 +199,24 @@ pub(crate) fn contiguous_f32<'a>(st: &'a CpuStorage, l: &Layout, what: &str) -> 
     Ok(&v[a..b])
 }
 
-/// Column buffers (f32 elements, all images together) up to which a batch's images are
-/// convolved side by side: 128 MB. Larger layers (the official width's 256-pixel levels: 377 MB
-/// of columns per image) go one image at a time with a threaded product.
-const SCRATCH_BUDGET: usize = 32 << 20;
+/// Column elements (f32) of one block: 1 MB, half of this machine's 2 MB L2 per core, so that
+/// a block's columns are still cached when the product reads them (whole-image columns of the
+/// official width's 256-pixel level are 377 MB: written to memory, faulted in, then packed again
+/// by gemm). A block is at least one output row.
+const BLOCK_ELEMS: usize = 1 << 18;
 
-/// The shape of one image's convolution.
+/// The same for the shifted copies of [`Geometry::shifted_rows`] (4 MB): `K - 1` of a block's
+/// input rows are halo, so taller blocks copy less (the official width's level 0 gets 6 rows);
+/// 1 and 16 MB measured the same.
+const SHIFTED_ELEMS: usize = 1 << 20;
+
+thread_local! {
+    /// Each thread's column buffer, reused across calls: every element a block uses is written
+    /// by [`Geometry::im2col_rows`] first, so it is never cleared.
+    static COLS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// The shape of one image's convolution (`top`/`left`: zero rows/columns before the input).
 #[derive(Debug, Clone, Copy)]
 struct Geometry {
     c: usize,
@@ -111,7 +224,8 @@ struct Geometry {
     w: usize,
     k: usize,
     s: usize,
-    p: usize,
+    top: usize,
+    left: usize,
     oh: usize,
     ow: usize,
 }
@@ -119,38 +233,94 @@ struct Geometry {
 impl Geometry {
     /// A 1x1 convolution without stride or padding reads its input as the columns.
     fn is_pointwise(&self) -> bool {
-        self.k == 1 && self.s == 1 && self.p == 0
+        self.k == 1 && self.s == 1 && self.top == 0 && self.left == 0
     }
 
-    /// One image `[C, H, W]` -> `cols` `[C * K * K, OH * OW]`: row `(c, ky, kx)` (the weights'
-    /// order) holds that tap of every output position, zeros where it hangs over the padded
-    /// border. Rows are filled a run of output columns at a time, so a stride-1 kernel copies
-    /// whole image rows instead of `K` values per position; every element is written.
-    fn im2col(&self, x: &[f32], cols: &mut [f32]) {
+    /// A stride-1 convolution whose output rows are as wide as the input's (the 3x3 "same"
+    /// convolutions): its columns are shifted copies of whole input rows.
+    fn is_shifted(&self) -> bool {
+        self.s == 1 && self.k > 1 && self.ow == self.w && self.left < self.w && self.k <= self.w
+    }
+
+    /// For output rows `oy0..oy1` of a [`Geometry::is_shifted`] convolution: `sh` `[C, K (kx),
+    /// R + K - 1, W]` (`R` the block's rows) with `sh[c, kx, r, ox] = x[c, oy0 - top + r,
+    /// ox + kx - left]`, zero outside the image. Kernel row `ky`'s columns are then the rows
+    /// `ky..ky + R` of every `(c, kx)` plane: one strided matrix, about `K` times fewer copies
+    /// than im2col (each plane is one flat copy, its wrapped border columns zeroed after).
+    fn shifted_rows(&self, x: &[f32], oy0: usize, oy1: usize, sh: &mut [f32]) {
+        let Geometry {
+            c,
+            h,
+            w,
+            k,
+            top,
+            left,
+            ..
+        } = *self;
+        let rows = oy1 - oy0 + k - 1;
+        let plane = rows * w;
+        // Buffer rows `r_lo..r_hi` hold input rows `oy0 - top + r` inside the image.
+        let r_lo = top.saturating_sub(oy0).min(rows);
+        let r_hi = (h + top).saturating_sub(oy0).clamp(r_lo, rows);
+        for (p, dst) in sh[..c * k * plane].chunks_exact_mut(plane).enumerate() {
+            let (ci, kx) = (p / k, p % k);
+            let src = &x[ci * h * w..][..h * w];
+            dst[..r_lo * w].fill(0.0);
+            dst[r_hi * w..].fill(0.0);
+            if r_lo == r_hi {
+                continue;
+            }
+            let d = &mut dst[r_lo * w..r_hi * w];
+            let shift = kx as isize - left as isize;
+            // The flat source index of d[0], and the part of `d` whose source is in the image.
+            let start = ((oy0 + r_lo - top) * w) as isize + shift;
+            let a = (-start).clamp(0, d.len() as isize) as usize;
+            let b = ((h * w) as isize - start).clamp(a as isize, d.len() as isize) as usize;
+            d[..a].fill(0.0);
+            d[b..].fill(0.0);
+            let s0 = (start + a as isize) as usize;
+            d[a..b].copy_from_slice(&src[s0..s0 + (b - a)]);
+            // Columns whose source `ox + shift` left the row read the neighbouring row.
+            let cut = shift.unsigned_abs();
+            for line in d.chunks_exact_mut(w) {
+                if shift < 0 {
+                    line[..cut].fill(0.0);
+                } else if shift > 0 {
+                    line[w - cut..].fill(0.0);
+                }
+            }
+        }
+    }
+
+    /// Output rows `oy0..oy1` of one image `[C, H, W]` -> `cols` `[C * K * K, (oy1 - oy0) *
+    /// OW]`: row `(c, ky, kx)` (the weights' order) holds that tap of every output position of
+    /// the block, zeros where it hangs over the padded border. Rows are filled a run of output
+    /// columns at a time, so a stride-1 kernel copies whole image rows instead of `K` values per
+    /// position; every element is written.
+    fn im2col_rows(&self, x: &[f32], oy0: usize, oy1: usize, cols: &mut [f32]) {
         let Geometry {
             h,
             w,
             k,
             s,
-            p,
-            oh,
+            top,
+            left,
             ow,
             ..
         } = *self;
-        let plane = oh * ow;
-        cols.par_chunks_mut(plane).enumerate().for_each(|(r, dst)| {
+        let nb = (oy1 - oy0) * ow;
+        for (r, dst) in cols.chunks_exact_mut(nb).enumerate() {
             let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
             let src = &x[ci * h * w..][..h * w];
-            // Output columns whose input column `ox * s + kx - p` is inside the image.
-            let ox_lo = p.saturating_sub(kx).div_ceil(s);
-            let ox_hi = ((w + p).saturating_sub(kx)).div_ceil(s).min(ow);
+            // Output columns whose input column `ox * s + kx - left` is inside the image.
+            let ox_lo = left.saturating_sub(kx).div_ceil(s).min(ow);
+            let ox_hi = ((w + left).saturating_sub(kx)).div_ceil(s).min(ow);
             if ox_lo >= ox_hi {
                 dst.fill(0.0);
-                return;
+                continue;
             }
-            for oy in 0..oh {
-                let d = &mut dst[oy * ow..(oy + 1) * ow];
-                let iy = (oy * s + ky) as isize - p as isize;
+            for (oy, d) in (oy0..oy1).zip(dst.chunks_exact_mut(ow)) {
+                let iy = (oy * s + ky) as isize - top as isize;
                 if iy < 0 || iy >= h as isize {
                     d.fill(0.0);
                     continue;
@@ -158,7 +328,7 @@ impl Geometry {
                 d[..ox_lo].fill(0.0);
                 d[ox_hi..].fill(0.0);
                 let line = &src[iy as usize * w..][..w];
-                let x0 = ox_lo * s + kx - p;
+                let x0 = ox_lo * s + kx - left;
                 if s == 1 {
                     d[ox_lo..ox_hi].copy_from_slice(&line[x0..x0 + ox_hi - ox_lo]);
                 } else {
@@ -167,19 +337,194 @@ impl Geometry {
                     }
                 }
             }
-        });
+        }
     }
 }
 
-/// The convolution of `x` `[N, C, H, W]` with weights `[OC, C, K, K]`: per image the columns
-/// (into a scratch buffer reused across images; the images of a batch side by side on the
-/// threads when their columns fit [`SCRATCH_BUDGET`]), then `out[OC, P] = bias + W · cols`
-/// written straight into the NCHW output (the transposed orientation, positions as the
-/// product's rows, measured no faster).
+/// The output's base pointer, shared by the tasks that fill disjoint blocks of it.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+
+// SAFETY: the tasks that share it write disjoint elements (see `ConvOp::run`).
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// The pointer (a method, so that closures capture the whole `Sync` wrapper).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// The convolution of `x` `[N, C, H, W]` with weights `[OC, C, K, K]`, in blocks of output
+/// rows of one image each: the block's columns (in this thread's buffer), its output rows set
+/// to the bias, `out[OC, block] += W · cols` straight into the NCHW output, then the epilogue.
+/// Blocks run side by side on the threads ([`threads::available`]), a serial product each: a
+/// layer splits into threads poorly, its blocks do not.
 struct ConvOp {
     geom: Geometry,
     oc: usize,
     bias: Option<Vec<f32>>,
+    epilogue: Epilogue,
+}
+
+impl ConvOp {
+    /// The output of `n` images (`residual` with the output's layout for [`Epilogue::Add`]).
+    fn run(&self, x: &[f32], wt: &[f32], residual: Option<&[f32]>, n: usize) -> Result<Vec<f32>> {
+        let g = self.geom;
+        let (oc, plane, taps) = (self.oc, g.oh * g.ow, g.c * g.k * g.k);
+        let image = g.c * g.h * g.w;
+        let out_len = n * oc * plane;
+        if x.len() != n * image || wt.len() != oc * taps {
+            candle_core::bail!("conv2d: input or weights do not match the geometry");
+        }
+        if matches!(self.epilogue, Epilogue::Add) && residual.is_none_or(|r| r.len() != out_len) {
+            candle_core::bail!("conv2d: the residual does not match the output");
+        }
+        let threads = threads::available();
+        // Stride-1 convolutions that keep the width take the shifted copies, with the weights
+        // regrouped per kernel row: `[K (ky), OC, C * K (c, kx)]`.
+        let shifted: Vec<f32> = if g.is_shifted() {
+            let k = g.k;
+            let mut v = Vec::with_capacity(oc * taps);
+            for ky in 0..k {
+                for o in 0..oc {
+                    for ci in 0..g.c {
+                        let at = o * taps + ci * k * k + ky * k;
+                        v.extend_from_slice(&wt[at..at + k]);
+                    }
+                }
+            }
+            v
+        } else {
+            Vec::new()
+        };
+        let mut rows = if g.is_pointwise() {
+            g.oh
+        } else if g.is_shifted() {
+            (SHIFTED_ELEMS / (g.c * g.k * g.w))
+                .saturating_sub(g.k - 1)
+                .clamp(1, g.oh)
+        } else {
+            (BLOCK_ELEMS / (taps * g.ow)).clamp(1, g.oh)
+        };
+        if threads > 1 && n < threads {
+            // Fewer images than threads: at least one block per thread.
+            rows = rows.min(g.oh.div_ceil(threads.div_ceil(n)));
+        }
+        let per_image = g.oh.div_ceil(rows);
+        let mut out: Vec<f32> = Vec::with_capacity(out_len);
+        let dst = OutPtr(out.as_mut_ptr());
+        let block = |item: usize| {
+            let (i, b) = (item / per_image, item % per_image);
+            let (oy0, oy1) = (b * rows, ((b + 1) * rows).min(g.oh));
+            let (p0, nb) = (oy0 * g.ow, (oy1 - oy0) * g.ow);
+            let xi = &x[i * image..][..image];
+            let base = i * oc * plane + p0;
+            // The block's `OC` output row segments: disjoint from every other block's.
+            let segment = |o: usize| -> *mut f32 {
+                // SAFETY: `base + o * plane + nb <= out_len`, inside the allocation.
+                unsafe { dst.get().add(base + o * plane) }
+            };
+            for o in 0..oc {
+                let init = self.bias.as_ref().map_or(0.0, |b| b[o]);
+                // SAFETY: this task alone touches the segment; writing needs no initialised
+                // memory.
+                let seg = unsafe {
+                    std::slice::from_raw_parts_mut(segment(o) as *mut MaybeUninit<f32>, nb)
+                };
+                seg.fill(MaybeUninit::new(init));
+            }
+            // `out[OC, block] += lhs (OC x kk, row stride kk) · rhs (kk x nb, row stride rs)`.
+            let product = |lhs: &[f32], kk: usize, rhs: &[f32], rs: usize| {
+                // The operand views must lie inside their slices: this keeps the call sound.
+                assert!(lhs.len() >= oc * kk && rhs.len() > (kk - 1) * rs + nb - 1);
+                // SAFETY: lhs and rhs lie inside their slices (asserted above), and the
+                // destination rows `o * plane + (0..nb)` past `base` are this block's
+                // initialised segments.
+                unsafe {
+                    gemm::gemm(
+                        oc,
+                        nb,
+                        kk,
+                        dst.get().add(base),
+                        1,
+                        plane as isize,
+                        true,
+                        lhs.as_ptr(),
+                        1,
+                        kk as isize,
+                        rhs.as_ptr(),
+                        1,
+                        rs as isize,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    )
+                }
+            };
+            if g.is_pointwise() {
+                product(wt, taps, &xi[p0..], plane);
+            } else {
+                let len = if shifted.is_empty() {
+                    taps * nb
+                } else {
+                    g.c * g.k * (oy1 - oy0 + g.k - 1) * g.w
+                };
+                COLS.with(|buf| {
+                    let mut buf = buf.borrow_mut();
+                    if buf.len() < len {
+                        buf.resize(len, 0.0);
+                    }
+                    let cols = &mut buf[..len];
+                    if shifted.is_empty() {
+                        g.im2col_rows(xi, oy0, oy1, cols);
+                        product(wt, taps, cols, nb);
+                    } else {
+                        // One product per kernel row `ky`: its input rows start `ky` rows
+                        // into each `(c, kx)` plane of the shifted copies.
+                        g.shifted_rows(xi, oy0, oy1, cols);
+                        let (kk, rs) = (g.c * g.k, len / (g.c * g.k));
+                        for ky in 0..g.k {
+                            product(&shifted[ky * oc * kk..], kk, &cols[ky * g.w..], rs);
+                        }
+                    }
+                });
+            }
+            for o in 0..oc {
+                // SAFETY: the segment is this task's and initialised above.
+                let seg = unsafe { std::slice::from_raw_parts_mut(segment(o), nb) };
+                let at = i * oc * plane + o * plane + p0;
+                match self.epilogue {
+                    Epilogue::None => {}
+                    Epilogue::Add => {
+                        let r = &residual.expect("checked above")[at..at + nb];
+                        for (y, &r) in seg.iter_mut().zip(r) {
+                            *y += r;
+                        }
+                    }
+                    Epilogue::Mix { keep, ratio } => {
+                        // The input has the output's shape (checked by the caller).
+                        for (y, &v) in seg.iter_mut().zip(&x[at..at + nb]) {
+                            *y = v * keep + *y * ratio;
+                        }
+                    }
+                }
+            }
+        };
+        let items = n * per_image;
+        if threads > 1 && items > 1 {
+            (0..items).into_par_iter().for_each(block);
+        } else {
+            (0..items).for_each(block);
+        }
+        // SAFETY: the blocks cover every (image, channel, position) once, each initialised.
+        unsafe { out.set_len(out_len) };
+        Ok(out)
+    }
 }
 
 impl CustomOp2 for ConvOp {
@@ -196,58 +541,34 @@ impl CustomOp2 for ConvOp {
     ) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(s1, l1, "conv2d")?;
         let wt = contiguous_f32(s2, l2, "conv2d weights")?;
-        let g = self.geom;
-        let (oc, plane, taps) = (self.oc, g.oh * g.ow, g.c * g.k * g.k);
         let n = l1.dims()[0];
-        if x.len() != n * g.c * g.h * g.w || wt.len() != oc * taps {
-            candle_core::bail!("conv2d: input or weights do not match the geometry");
-        }
-        let image = g.c * g.h * g.w;
-        let scratch_len = if g.is_pointwise() { 0 } else { taps * plane };
-        // One image: its columns, the bias, `y (OC x P) = W (OC x taps) · cols (taps x P)`.
-        let one = |xi: &[f32], y: &mut [f32], scratch: &mut [f32], parallel: bool| {
-            let cols: &[f32] = if g.is_pointwise() {
-                xi
-            } else {
-                g.im2col(xi, scratch);
-                scratch
-            };
-            if let Some(b) = &self.bias {
-                for (row, &bv) in y.chunks_mut(plane).zip(b) {
-                    row.fill(bv);
-                }
-            }
-            vecmath::matmul(
-                (oc, plane, taps),
-                y,
-                plane,
-                self.bias.is_some(),
-                wt,
-                (taps, 1),
-                cols,
-                (plane, 1),
-                1.0,
-                parallel,
-            );
-        };
-        let mut out = vec![0f32; n * oc * plane];
-        let threads = rayon::current_num_threads();
-        if threads > 1 && n >= threads && scratch_len * n <= SCRATCH_BUDGET {
-            // Images side by side (a serial product each): small layers split into threads
-            // poorly, whole images do not.
-            out.par_chunks_mut(oc * plane)
-                .zip(x.par_chunks(image))
-                .for_each_init(
-                    || vec![0f32; scratch_len],
-                    |scratch, (y, xi)| one(xi, y, scratch, false),
-                );
-        } else {
-            let mut scratch = vec![0f32; scratch_len];
-            for (y, xi) in out.chunks_mut(oc * plane).zip(x.chunks(image)) {
-                one(xi, y, &mut scratch, true);
-            }
-        }
-        Ok((CpuStorage::F32(out), Shape::from((n, oc, plane))))
+        let out = self.run(x, wt, None, n)?;
+        let shape = Shape::from((n, self.oc, self.geom.oh * self.geom.ow));
+        Ok((CpuStorage::F32(out), shape))
+    }
+}
+
+impl CustomOp3 for ConvOp {
+    fn name(&self) -> &'static str {
+        "conv2d-im2col-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, "conv2d")?;
+        let wt = contiguous_f32(s2, l2, "conv2d weights")?;
+        let r = contiguous_f32(s3, l3, "conv2d residual")?;
+        let n = l1.dims()[0];
+        let out = self.run(x, wt, Some(r), n)?;
+        let shape = Shape::from((n, self.oc, self.geom.oh * self.geom.ow));
+        Ok((CpuStorage::F32(out), shape))
     }
 }
 
@@ -293,10 +614,23 @@ mod tests {
         Conv2d::new(candle_nn::Conv2d::new(w, bias.then_some(b), cfg))
     }
 
-    /// im2col + gemm equals candle's convolution for the VQ-VAE's kernel shapes, odd sizes.
+    fn max_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
+        assert_eq!(a.dims(), b.dims());
+        (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()
+    }
+
+    fn on_threads<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(f)
+    }
+
+    /// im2col + gemm equals candle's convolution for the VQ-VAE's kernel shapes, odd sizes,
+    /// and for layers of several blocks (wide rows, many taps).
     #[test]
     fn im2col_matches_candle_conv2d() -> Result<()> {
-        let dev = Device::Cpu;
         for ((k, s, p, cin, cout, h, w), bias) in [
             (3, 1, 1, 5, 7, 9, 11),
             (3, 2, 0, 4, 6, 10, 7),
@@ -304,50 +638,149 @@ mod tests {
             (3, 2, 2, 2, 3, 5, 6),
             (1, 1, 0, 8, 3, 5, 5),
             (3, 1, 0, 2, 2, 3, 4),
+            // 576 taps x 203 columns: 2 rows per block, 3 blocks with a short last one.
+            (3, 1, 1, 64, 5, 5, 203),
+            (3, 2, 0, 64, 3, 9, 401),
         ]
         .into_iter()
         .flat_map(|shape| [(shape, true), (shape, false)])
         {
             let c = conv_with(k, s, p, cin, cout, bias);
-            let x = uniform((2, cin, h, w), (h * 100 + w) as u64)?.to_device(&dev)?;
+            let x = uniform((2, cin, h, w), (h * 100 + w) as u64)?;
             assert!(c.fast_path(&x));
-            let fast = c.forward(&x)?;
             let reference = c.inner.forward(&x)?;
-            assert_eq!(fast.dims(), reference.dims());
-            let d = (fast - reference)?
-                .abs()?
-                .flatten_all()?
-                .max(0)?
-                .to_scalar::<f32>()?;
-            assert!(d < 1e-4, "k{k} s{s} p{p} bias {bias}: differs by {d}");
+            for threads in [1, 2, 3] {
+                let fast = on_threads(threads, || c.forward(&x))?;
+                let d = max_diff(&fast, &reference)?;
+                assert!(
+                    d < 1e-4,
+                    "k{k} s{s} p{p} {h}x{w} bias {bias}: differs by {d}"
+                );
+            }
         }
         Ok(())
     }
 
-    /// The batch's images side by side on two threads give what one thread gives, bit for bit.
+    /// However the blocks fall on the threads (images side by side, one image split into row
+    /// blocks), the output is the same bit for bit.
     #[test]
-    fn images_side_by_side_match_one_at_a_time() -> Result<()> {
-        let c = conv(3, 1, 1, 4, 6);
-        let x = uniform((4, 4, 9, 7), 5)?;
-        let run = |threads: usize| -> Result<Vec<f32>> {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-            pool.install(|| c.forward(&x)?.flatten_all()?.to_vec1::<f32>())
-        };
-        assert_eq!(run(1)?, run(2)?);
+    fn threads_do_not_change_the_bits() -> Result<()> {
+        for (n, cin, h, w) in [(4, 4, 9, 7), (1, 64, 7, 203), (3, 8, 5, 6)] {
+            let c = conv(3, 1, 1, cin, 6);
+            let x = uniform((n, cin, h, w), 5)?;
+            let run = |threads: usize| -> Result<Vec<f32>> {
+                on_threads(threads, || c.forward(&x)?.flatten_all()?.to_vec1::<f32>())
+            };
+            let one = run(1)?;
+            assert_eq!(one, run(2)?);
+            assert_eq!(one, run(3)?);
+            assert_eq!(one, threads::serial(|| on_threads(2, || run(2)))?);
+        }
         Ok(())
     }
 
-    /// With gradients tracked the candle op (which has a backward) runs.
+    /// The folded zero padding equals padding the input first (`Downsample`: one row and one
+    /// column after the image, stride 2), and other uneven pads.
+    #[test]
+    fn folded_padding_matches_padding_first() -> Result<()> {
+        for (pad, (k, s, p), (h, w)) in [
+            (
+                Padding {
+                    bottom: 1,
+                    right: 1,
+                    ..Default::default()
+                },
+                (3, 2, 0),
+                (8, 8),
+            ),
+            (
+                Padding {
+                    bottom: 1,
+                    right: 1,
+                    ..Default::default()
+                },
+                (3, 2, 0),
+                (7, 9),
+            ),
+            (
+                Padding {
+                    top: 2,
+                    bottom: 0,
+                    left: 1,
+                    right: 3,
+                },
+                (3, 1, 1),
+                (5, 6),
+            ),
+        ] {
+            let c = conv(k, s, p, 3, 5);
+            let x = uniform((2, 3, h, w), 11)?;
+            let padded = x
+                .pad_with_zeros(3, pad.left, pad.right)?
+                .pad_with_zeros(2, pad.top, pad.bottom)?;
+            let fast = c.forward_padded(&x, pad)?;
+            // Within rounding of the fast path on the padded input (which may take the shifted
+            // copies where the folded padding cannot) and of candle's convolution.
+            assert!(max_diff(&fast, &c.forward(&padded)?)? < 1e-5);
+            assert!(max_diff(&fast, &c.inner.forward(&padded)?)? < 1e-4);
+        }
+        Ok(())
+    }
+
+    /// The fused residual add and phi mix give the bits of the convolution followed by candle's
+    /// add and affine ops.
+    #[test]
+    fn epilogues_match_the_composed_ops() -> Result<()> {
+        for (n, ch, h, w) in [(2, 5, 7, 9), (1, 64, 4, 203), (3, 1, 1, 1)] {
+            let c = conv(3, 1, 1, ch, ch);
+            let x = uniform((n, ch, h, w), 21)?;
+            let r = uniform((n, ch, h, w), 22)?;
+            for threads in [1, 2] {
+                on_threads(threads, || -> Result<()> {
+                    let plain = c.forward(&x)?;
+                    let add = c.forward_add(&x, &r)?;
+                    let composed = (&r + &plain)?;
+                    assert_eq!(
+                        add.flatten_all()?.to_vec1::<f32>()?,
+                        composed.flatten_all()?.to_vec1::<f32>()?
+                    );
+                    let mix = c.forward_mix(&x, 0.5, 0.5)?;
+                    let composed = ((&x * 0.5)? + (&plain * 0.5)?)?;
+                    assert_eq!(
+                        mix.flatten_all()?.to_vec1::<f32>()?,
+                        composed.flatten_all()?.to_vec1::<f32>()?
+                    );
+                    let mix = c.forward_mix(&x, 0.75, 0.25)?;
+                    let composed = ((&x * 0.75)? + (&plain * 0.25)?)?;
+                    assert!(max_diff(&mix, &composed)? == 0.0);
+                    Ok(())
+                })?;
+            }
+        }
+        // A residual of another shape is an error of the composed add, not a wrong result.
+        let c = conv(3, 1, 1, 2, 2);
+        let x = uniform((1, 2, 4, 4), 1)?;
+        assert!(c.forward_add(&x, &uniform((1, 2, 4, 5), 2)?).is_err());
+        Ok(())
+    }
+
+    /// With gradients tracked the candle ops (which have a backward) run, padded, added and
+    /// mixed ones included.
     #[test]
     fn training_keeps_the_differentiable_op() -> Result<()> {
         let c = conv(3, 1, 1, 2, 2);
         let x = Var::from_tensor(&uniform((1, 2, 4, 4), 7)?)?;
         assert!(!c.fast_path(x.as_tensor()));
-        let g = c.forward(x.as_tensor())?.sum_all()?.backward()?;
-        assert!(g.get(x.as_tensor()).is_some());
+        let x = x.as_tensor();
+        let y = (c.forward(x)? + c.forward_add(x, x)? + c.forward_mix(x, 0.5, 0.5)?)?;
+        let pad = Padding {
+            bottom: 1,
+            right: 1,
+            ..Default::default()
+        };
+        let y = (y.sum_all()? + c.forward_padded(x, pad)?.sum_all()?)?;
+        let g = y.backward()?;
+        assert!(g.get(x).is_some());
         Ok(())
     }
 }

@@ -6,6 +6,7 @@
 //! Entry points: [`VqVae::load`], [`VqVae::encode_images`], [`VqVae::decode_tokens`],
 //! [`Var::load`], [`generate::generate`], [`check::run_check`], [`train::train`].
 
+pub mod attn;
 pub mod bench;
 pub mod check;
 pub mod config;
@@ -17,6 +18,7 @@ pub mod quant;
 pub mod recon;
 pub mod resample;
 pub mod sample;
+pub mod threads;
 pub mod train;
 pub mod transformer;
 pub mod vae;

@@ -9,6 +9,7 @@
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::{GroupNorm, VarBuilder};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 const GROUPS: usize = 32;
 const EPS: f64 = 1e-6;
@@ -95,46 +96,63 @@ impl CustomOp1 for GroupNormOp {
         let plane: usize = dims[2..].iter().product();
         let per_group = c / GROUPS;
         let len = per_group * plane;
-        let mut out = vec![0f32; x.len()];
-        out.par_chunks_mut(len)
-            .zip(x.par_chunks(len))
-            .enumerate()
-            .for_each(|(ng, (dst, src))| {
-                let g = ng % GROUPS;
-                // Lane sums in f32 over blocks, the blocks added in f64: two passes, as the
-                // composed op (mean first, then the mean square of the deviations).
-                let mean = src
-                    .chunks(BLOCK)
-                    .map(|b| vecmath::sum(b) as f64)
-                    .sum::<f64>()
-                    / len as f64;
-                let mean = mean as f32;
-                let mut dev = [0f32; BLOCK];
-                let var = src
-                    .chunks(BLOCK)
-                    .map(|b| {
-                        let d = &mut dev[..b.len()];
-                        for (d, &v) in d.iter_mut().zip(b) {
-                            *d = (v - mean) * (v - mean);
-                        }
-                        vecmath::sum(d) as f64
-                    })
-                    .sum::<f64>()
-                    / len as f64;
-                let inv = (1.0 / (var + EPS).sqrt()) as f32;
-                for ci in 0..per_group {
-                    let ch = g * per_group + ci;
-                    let (w, bias) = (self.weight[ch] * inv, self.bias[ch]);
-                    let rows = ci * plane..(ci + 1) * plane;
-                    let d = &mut dst[rows.clone()];
-                    for (o, &v) in d.iter_mut().zip(&src[rows]) {
-                        *o = (v - mean) * w + bias;
+        if len == 0 {
+            return Ok((CpuStorage::F32(Vec::new()), l.shape().clone()));
+        }
+        // Every element is written once below: no zeroed buffer first.
+        let mut out: Vec<f32> = Vec::with_capacity(x.len());
+        let group = |ng: usize, dst: &mut [MaybeUninit<f32>], src: &[f32]| {
+            let g = ng % GROUPS;
+            // Lane sums in f32 over blocks, the blocks added in f64: two passes, as the
+            // composed op (mean first, then the mean square of the deviations).
+            let mean = src
+                .chunks(BLOCK)
+                .map(|b| vecmath::sum(b) as f64)
+                .sum::<f64>()
+                / len as f64;
+            let mean = mean as f32;
+            let mut dev = [0f32; BLOCK];
+            let var = src
+                .chunks(BLOCK)
+                .map(|b| {
+                    let d = &mut dev[..b.len()];
+                    for (d, &v) in d.iter_mut().zip(b) {
+                        *d = (v - mean) * (v - mean);
                     }
-                    if self.silu {
-                        vecmath::silu_in_place(d);
-                    }
+                    vecmath::sum(d) as f64
+                })
+                .sum::<f64>()
+                / len as f64;
+            let inv = (1.0 / (var + EPS).sqrt()) as f32;
+            for ci in 0..per_group {
+                let ch = g * per_group + ci;
+                let (w, bias) = (self.weight[ch] * inv, self.bias[ch]);
+                let rows = ci * plane..(ci + 1) * plane;
+                let d = &mut dst[rows.clone()];
+                for (o, &v) in d.iter_mut().zip(&src[rows]) {
+                    o.write((v - mean) * w + bias);
                 }
-            });
+                // SAFETY: every element of `d` was written just above.
+                let d = unsafe { &mut *(d as *mut [MaybeUninit<f32>] as *mut [f32]) };
+                if self.silu {
+                    vecmath::silu_in_place(d);
+                }
+            }
+        };
+        let spare = &mut out.spare_capacity_mut()[..x.len()];
+        if crate::threads::available() > 1 {
+            spare
+                .par_chunks_mut(len)
+                .zip(x.par_chunks(len))
+                .enumerate()
+                .for_each(|(ng, (dst, src))| group(ng, dst, src));
+        } else {
+            for (ng, (dst, src)) in spare.chunks_mut(len).zip(x.chunks(len)).enumerate() {
+                group(ng, dst, src);
+            }
+        }
+        // SAFETY: the groups cover the output, each element written once.
+        unsafe { out.set_len(x.len()) };
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 }
@@ -174,8 +192,12 @@ mod tests {
             };
             let x = uniform(shape, i as u64, 3.0, 50.0);
             assert!(norm.fast_path(&x));
-            for silu in [false, true] {
-                let fused = norm.apply(&x, silu)?;
+            for (silu, threads) in [(false, 1), (true, 1), (false, 2), (true, 2)] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                let fused = pool.install(|| norm.apply(&x, silu))?;
                 let composed = norm.inner.forward(&x)?;
                 let composed = if silu { composed.silu()? } else { composed };
                 let d = (fused - composed)?
@@ -183,7 +205,10 @@ mod tests {
                     .flatten_all()?
                     .max(0)?
                     .to_scalar::<f32>()?;
-                assert!(d < 2e-5, "{shape:?} silu {silu}: differs by {d}");
+                assert!(
+                    d < 2e-5,
+                    "{shape:?} silu {silu} threads {threads}: differs by {d}"
+                );
             }
         }
         Ok(())

@@ -3,10 +3,11 @@
 //!
 //! Every op here has a backward in candle (composed group norm and softmax), so the same code
 //! serves inference and the domain-tokenizer training; CPU inference takes the fused
-//! convolution and norm kernels of [`crate::conv`] and [`crate::norm`].
+//! convolution, norm and attention kernels of [`crate::conv`], [`crate::norm`] and
+//! [`crate::attn`].
 
 use crate::config::VqVaeConfig;
-use crate::conv::Conv2d;
+use crate::conv::{Conv2d, Padding};
 use crate::norm::Normalize;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Conv2dConfig, VarBuilder};
@@ -63,10 +64,11 @@ impl ResnetBlock {
 impl Module for ResnetBlock {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let h = self.conv1.forward(&self.norm1.forward_silu(x)?)?;
-        let h = self.conv2.forward(&self.norm2.forward_silu(&h)?)?;
+        let h = self.norm2.forward_silu(&h)?;
+        // The skip connection is added inside conv2's kernel on the inference path.
         match &self.nin_shortcut {
-            Some(s) => s.forward(x)? + h,
-            None => x + h,
+            Some(s) => self.conv2.forward_add(&h, &s.forward(x)?),
+            None => self.conv2.forward_add(&h, x),
         }
     }
 }
@@ -97,6 +99,9 @@ impl Module for AttnBlock {
         let qkv = self.qkv.forward(&self.norm.forward(x)?)?;
         let (b, _, h, w) = qkv.dims4()?;
         let c = self.c;
+        if let Some(out) = crate::attn::attention(&qkv.reshape((b, 3 * c, h * w))?, c)? {
+            return self.proj_out.forward_add(&out.reshape((b, c, h, w))?, x);
+        }
         let qkv = qkv.reshape((b, 3, c, h * w))?;
         let q = qkv
             .narrow(1, 0, 1)?
@@ -109,7 +114,7 @@ impl Module for AttnBlock {
         let attn = candle_nn::ops::softmax(&attn, 2)?;
         let out = v.matmul(&attn.transpose(1, 2)?.contiguous()?)?; // B,C,HWq
         let out = out.reshape((b, c, h, w))?;
-        x + self.proj_out.forward(&out)?
+        self.proj_out.forward_add(&out, x)
     }
 }
 
@@ -121,8 +126,12 @@ pub struct Downsample {
 
 impl Module for Downsample {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = x.pad_with_zeros(3, 0, 1)?.pad_with_zeros(2, 0, 1)?;
-        self.conv.forward(&x)
+        let pad = Padding {
+            bottom: 1,
+            right: 1,
+            ..Default::default()
+        };
+        self.conv.forward_padded(x, pad)
     }
 }
 

@@ -139,9 +139,41 @@ impl VqVae {
     }
 
     /// Token ids of the first `upto` scales for a batch tensor, as `[B, pn²]` u32 tensors.
+    ///
+    /// On the CPU with several rayon threads the batch is split into one sub-batch per thread,
+    /// each encoded start to finish on its thread ([`crate::threads`]): every op runs on all
+    /// threads this way, candle's element-wise ones included, with no barrier between them. An
+    /// image's ids do not depend on the split (each kernel computes an image alone).
     pub fn encode_tensor(&self, x: &Tensor, upto: usize) -> Result<Vec<Tensor>> {
+        // Anything but a batch of images goes straight on (and gets encode_f's error).
+        let &[b, _, _, _] = x.dims() else {
+            return self.encode_tensor_here(x, upto);
+        };
+        let parts = crate::threads::available().min(b);
+        if parts <= 1 || !self.device.is_cpu() {
+            return self.encode_tensor_here(x, upto);
+        }
+        let bounds: Vec<(usize, usize)> = (0..parts)
+            .map(|p| (p * b / parts, (p + 1) * b / parts - p * b / parts))
+            .collect();
+        let outs = bounds
+            .par_iter()
+            .map(|&(start, len)| {
+                crate::threads::serial(|| self.encode_tensor_here(&x.narrow(0, start, len)?, upto))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        (0..outs[0].len())
+            .map(|si| {
+                let scale: Vec<&Tensor> = outs.iter().map(|o| &o[si]).collect();
+                Ok(Tensor::cat(&scale, 0)?)
+            })
+            .collect()
+    }
+
+    /// [`VqVae::encode_tensor`] on the calling thread's share of the threads.
+    fn encode_tensor_here(&self, x: &Tensor, upto: usize) -> Result<Vec<Tensor>> {
         let f = self.encode_f(x)?;
-        Ok(self.quantize.encode(&f, upto)?.0)
+        Ok(self.quantize.encode_idx(&f, upto)?)
     }
 
     /// `fhat_to_img`: `decoder(post_quant_conv(f_hat)).clamp(-1,1)`.
