@@ -1,8 +1,9 @@
 //! Can the tiny policy learn on which side a named object is? A synthetic probe of the skill
 //! the arena's first actions need, with nothing else to learn:
 //! `cargo run --release -p umcot --example side_binding -- OUT_DIR [bind|side|colour|word|hue|mix] [STEPS] [IMAGE_SIDE]
-//! [vision|novision] [TRAIN_SAMPLES]` (`vision`: LoRA on the vision tower too, `model.lora_vision`;
-//! `TRAIN_SAMPLES` defaults to 2000).
+//! [vision|novision] [TRAIN_SAMPLES] [SEED]` (`vision`: LoRA on the vision tower too,
+//! `model.lora_vision`; `TRAIN_SAMPLES` defaults to 2000; `SEED`, default 0, seeds the training
+//! samples, the model and the trainer, the held-out samples stay the same).
 //!
 //! Each sample's three views are a grey, noisy room; one view holds a square of the named
 //! object's colour, and in `bind` and `colour` the other two hold squares of other objects'
@@ -143,7 +144,7 @@ fn write_store(dir: &Path, n: usize, seed: u64, probe: Probe) -> Result<()> {
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let out = PathBuf::from(args.get(1).context(
-        "usage: OUT_DIR [bind|side|colour|word|hue|mix] [STEPS] [IMAGE_SIDE] [vision|novision] [TRAIN_SAMPLES]",
+        "usage: OUT_DIR [bind|side|colour|word|hue|mix] [STEPS] [IMAGE_SIDE] [vision|novision] [TRAIN_SAMPLES] [SEED]",
     )?);
     let probe = match args.get(2).map(String::as_str) {
         None | Some("bind") => Probe::Bind,
@@ -160,8 +161,11 @@ fn main() -> Result<()> {
     let image_side: usize = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(56);
     let lora_vision = args.get(5).is_some_and(|s| s == "vision");
     let train_samples: usize = args.get(6).map(|s| s.parse()).transpose()?.unwrap_or(2000);
+    // Seeds the training samples, the model's init and the trainer's order (0: the runs of
+    // before this argument existed).
+    let seed: u64 = args.get(7).map(|s| s.parse()).transpose()?.unwrap_or(0);
     let (train_dir, test_dir) = (out.join("train_store"), out.join("test_store"));
-    write_store(&train_dir, train_samples, 1, probe)?;
+    write_store(&train_dir, train_samples, 1 + 1000 * seed, probe)?;
     let held_out = if probe == Probe::Mix {
         Probe::Bind
     } else {
@@ -172,7 +176,7 @@ fn main() -> Result<()> {
         model: ModelSpec {
             image_side,
             lora_vision,
-            ..ModelSpec::tiny(0)
+            ..ModelSpec::tiny(seed)
         },
         data: DataConfig {
             samples: train_dir,
@@ -185,6 +189,7 @@ fn main() -> Result<()> {
             lr: 2e-3,
             alignment: Alignment::None,
             checkpoint_every: 0,
+            seed,
             ..TrainSettings::default()
         },
     };
@@ -203,7 +208,7 @@ fn main() -> Result<()> {
         right += usize::from(best == truth);
     }
     println!(
-        "{} steps on {train_samples} samples, image side {image_side}, lora_vision {lora_vision}, {}: held-out first-action accuracy {:.3} (chance 0.333), loss {:.3} -> {:.3}",
+        "seed {seed}, {} steps on {train_samples} samples, image side {image_side}, lora_vision {lora_vision}, {}: held-out first-action accuracy {:.3} (chance 0.333), loss {:.3} -> {:.3}",
         steps,
         format!("{probe:?}").to_lowercase(),
         right as f64 / store.len() as f64,

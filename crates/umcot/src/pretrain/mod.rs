@@ -152,9 +152,9 @@ pub enum LocateForm {
     /// Every question at once: the description, "where is" in the short and in the mission
     /// form, and the navigation step of [`LocateForm::Act`]. The step's two halves (finding a
     /// named object among the views, reading the target out of the mission) beside their
-    /// composition: the `side_binding` probe learns the composition from such a mixture
-    /// (0.527 held out after 2000 iterations) and not from the composition alone (0.35).
-    /// The held-out "where is" scores pool both forms.
+    /// composition, as the `side_binding` probe's `mix` asks (docs/EXPERIMENTS.md: one mix
+    /// run bound above chance, a larger one did not). The held-out "where is" scores pool
+    /// both forms.
     Mix,
 }
 
