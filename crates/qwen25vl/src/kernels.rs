@@ -119,20 +119,7 @@ pub(crate) fn linear_rows(
     );
 }
 
-/// A raw pointer that rayon tasks may share: each task writes elements no other task touches
-/// (disjoint rows or column blocks of one output).
-#[derive(Clone, Copy)]
-pub(crate) struct SyncPtr(pub(crate) *mut f32);
-// SAFETY: used only for disjoint writes inside one parallel loop.
-unsafe impl Send for SyncPtr {}
-// SAFETY: as above.
-unsafe impl Sync for SyncPtr {}
-impl SyncPtr {
-    /// The pointer (a method, so that closures capture the whole `Sync` wrapper).
-    pub(crate) fn get(self) -> *mut f32 {
-        self.0
-    }
-}
+pub(crate) use vecmath::SyncPtr;
 
 /// The destination of `n` rows of `out` columns filled with `residual + bias` (either
 /// optional): the initial value of a [`linear_rows`] product, each element written once (no

@@ -341,21 +341,6 @@ impl Geometry {
     }
 }
 
-/// The output's base pointer, shared by the tasks that fill disjoint blocks of it.
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-
-// SAFETY: the tasks that share it write disjoint elements (see `ConvOp::run`).
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
-impl OutPtr {
-    /// The pointer (a method, so that closures capture the whole `Sync` wrapper).
-    fn get(self) -> *mut f32 {
-        self.0
-    }
-}
-
 /// The convolution of `x` `[N, C, H, W]` with weights `[OC, C, K, K]`, in blocks of output
 /// rows of one image each: the block's columns (in this thread's buffer), its output rows set
 /// to the bias, `out[OC, block] += W · cols` straight into the NCHW output, then the epilogue.
@@ -414,7 +399,8 @@ impl ConvOp {
         }
         let per_image = g.oh.div_ceil(rows);
         let mut out: Vec<f32> = Vec::with_capacity(out_len);
-        let dst = OutPtr(out.as_mut_ptr());
+        // The tasks fill disjoint blocks of the output (see the SAFETY notes below).
+        let dst = vecmath::SyncPtr(out.as_mut_ptr());
         let block = |item: usize| {
             let (i, b) = (item / per_image, item % per_image);
             let (oy0, oy1) = (b * rows, ((b + 1) * rows).min(g.oh));
