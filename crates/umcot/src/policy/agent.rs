@@ -1,17 +1,6 @@
-//! The FantasyVLN policy as an LH-VLN [`Agent`]: the trained network, prompted exactly as in
-//! training, in non-CoT mode by default.
-//!
-//! History follows the slicer's rule: the front views seen since the current subtask began (the
-//! last 20), cleared after every `stop`; the prompt carries the true stop count. One call decides
-//! up to 5 actions, executed open loop. In non-CoT mode the answer prefix
-//! `<think></think><var></var><answer>` is fed and decoding is constrained to the action tokens;
-//! an explicit CoT mode generates its reasoning freely and the actions are parsed from its
-//! `<answer>`: when none parses, the episode record says so and the agent takes `stop` (no random
-//! fallback); every such answer goes into the record's `cot_calls` (`[{"step", "text"}]`, the
-//! text cut at [`MAX_CALL_TEXT`] characters) for `fantasyvln report`. Frame embeddings are
-//! cached, so a step encodes only its new views.
+//! The trained policy as an [`Agent`]: one model call decides a chunk of actions, a step takes
+//! the next one, and the episode record gets the session's notes.
 
-use std::collections::VecDeque;
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
@@ -19,194 +8,13 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use candle_core::Device;
 use image::RgbImage;
-use lhvln::{fnv1a, Action, Agent, Episode, Observation, Privileged};
+use lhvln::{Action, Agent, Episode, Observation, Privileged};
 use qwen25vl::generate::{GenerateOptions, Generator, Prompt, Sampling};
 
+use super::session::push_history;
+use super::{model_dir_of, PolicyOptions, PolicySession, MAX_CALL_TEXT};
 use crate::navmodel::NavModel;
-use crate::prompt::{
-    build_user_prompt, parse_actions, Mode, PromptInput, MAX_HISTORY, WINDOW_SIZE,
-};
-
-/// Characters of one explicit-CoT answer kept in the episode record's `cot_calls`.
-pub const MAX_CALL_TEXT: usize = 4000;
-
-/// Settings of a [`PolicyAgent`].
-#[derive(Debug, Clone, Copy)]
-pub struct PolicyOptions {
-    /// The reasoning mode the prompt's gating tokens select.
-    pub mode: Mode,
-    /// Token budget of a CoT answer (reasoning + actions).
-    pub max_cot_tokens: usize,
-    /// Reuse frame embeddings across steps.
-    pub cache_frames: bool,
-    /// Softmax temperature of the decoding; 0 is arg-max (the default). Above 0 the agent
-    /// samples its actions from the learnt distribution, seeded per episode and call (see
-    /// [`PolicyOptions::seed`]): an uncertain `stop` is then taken in proportion to its
-    /// probability instead of never.
-    pub temperature: f64,
-    /// Seed of the sampling; a call's seed mixes it with the episode id and the call index, so
-    /// results do not depend on which worker ran an episode.
-    pub seed: u64,
-    /// Actions of each decided chunk that are executed before the next model call, 1 to
-    /// [`WINDOW_SIZE`]. The paper executes the whole chunk open loop (5, the default); fewer
-    /// re-plans from fresh views more often (receding horizon) at more calls per action.
-    pub actions_per_call: usize,
-    /// Added to the `stop` token's logit before each non-CoT action is chosen (0: the model's
-    /// own arg-max, the paper). A decoding prior for policies that stop too rarely; choose it
-    /// on the val split.
-    pub stop_bias: f32,
-}
-
-impl Default for PolicyOptions {
-    fn default() -> Self {
-        PolicyOptions {
-            mode: Mode::NonCot,
-            max_cot_tokens: 768,
-            cache_frames: true,
-            temperature: 0.0,
-            seed: 0,
-            actions_per_call: WINDOW_SIZE,
-            stop_bias: 0.0,
-        }
-    }
-}
-
-impl PolicyOptions {
-    /// Checks the settings a user gives (the temperature is finite and not negative).
-    pub fn validate(&self) -> Result<()> {
-        anyhow::ensure!(
-            self.temperature.is_finite() && self.temperature >= 0.0,
-            "temperature {} must be a finite number >= 0 (0: arg-max)",
-            self.temperature
-        );
-        anyhow::ensure!(
-            (1..=WINDOW_SIZE).contains(&self.actions_per_call),
-            "actions per call {} must be between 1 and {WINDOW_SIZE}",
-            self.actions_per_call
-        );
-        anyhow::ensure!(
-            self.stop_bias.is_finite(),
-            "stop bias {} must be finite",
-            self.stop_bias
-        );
-        Ok(())
-    }
-}
-
-/// What the policy keeps about one episode (one served session): the instruction, the history
-/// front views of the current subtask, the actions already decided, counters for the record.
-/// [`PolicyAgent`] keeps one for `eval`; a server keeps one per client session and steps it with
-/// [`PolicyAgent::step_session`], so served and evaluated decisions are the same code.
-#[derive(Debug, Clone, Default)]
-pub struct PolicySession {
-    instruction: String,
-    /// Hash of the episode's (session's) id (part of the sampling seed).
-    episode_hash: u64,
-    history: VecDeque<RgbImage>,
-    last: Option<Arc<lhvln::Views>>,
-    last_action: Option<Action>,
-    queue: VecDeque<Action>,
-    calls: usize,
-    parse_failures: usize,
-    model_seconds: f64,
-    last_text: Option<String>,
-    /// Actions taken in the episode so far (the step index of the next call).
-    steps: usize,
-    /// The text of the latest explicit-CoT answer, until `act` files it.
-    answer_text: Option<String>,
-    /// `(step, answer)` of every explicit-CoT call of the episode.
-    cot_calls: Vec<(usize, String)>,
-    /// Stops this session has taken (the default stop count of a served step).
-    stops: usize,
-}
-
-impl PolicySession {
-    /// A fresh session for `instruction`; `id` (an episode or session id) seeds the sampling.
-    pub fn new(id: &str, instruction: &str) -> PolicySession {
-        PolicySession {
-            instruction: instruction.to_string(),
-            episode_hash: fnv1a(id),
-            ..Default::default()
-        }
-    }
-
-    /// The instruction of the session.
-    pub fn instruction(&self) -> &str {
-        &self.instruction
-    }
-
-    /// Number of history frames the next prompt would carry.
-    pub fn history_len(&self) -> usize {
-        self.history.len()
-    }
-
-    /// Actions already decided by the last model call and not yet taken, in order.
-    pub fn planned(&self) -> impl Iterator<Item = Action> + '_ {
-        self.queue.iter().copied()
-    }
-
-    /// Stops taken in this session.
-    pub fn stops(&self) -> usize {
-        self.stops
-    }
-
-    /// Model calls made in this session.
-    pub fn calls(&self) -> usize {
-        self.calls
-    }
-
-    /// Takes the already-decided actions a client executed open loop without sending their
-    /// observations (`n` of them, at most the planned ones): they count as taken, and the
-    /// server never saw the views between them, so those views are not in the history.
-    pub fn skip_planned(&mut self, n: usize) -> usize {
-        let mut k = 0;
-        while k < n {
-            let Some(a) = self.queue.pop_front() else {
-                break;
-            };
-            if let Some(prev) = self.last.take() {
-                push_history(&mut self.history, &mut self.queue, self.last_action, &prev);
-            }
-            self.last_action = Some(a);
-            self.steps += 1;
-            if a == Action::Stop {
-                // The next step has no previous view to apply the rule to: clear now.
-                self.stops += 1;
-                self.history.clear();
-                self.queue.clear();
-            }
-            k += 1;
-        }
-        k
-    }
-
-    /// Takes the text of the explicit-CoT answer of the latest step, if it made a call.
-    pub fn take_step_reasoning(&mut self) -> Option<String> {
-        self.cot_calls
-            .last()
-            .filter(|(step, _)| step + 1 == self.steps)
-            .map(|(_, t)| t.clone())
-    }
-}
-
-/// The history rule after an action: cleared after a `stop` (with the plan), else the previous
-/// front view is appended (the last [`MAX_HISTORY`] kept).
-fn push_history(
-    history: &mut VecDeque<RgbImage>,
-    queue: &mut VecDeque<Action>,
-    last_action: Option<Action>,
-    prev: &lhvln::Views,
-) {
-    if last_action == Some(Action::Stop) {
-        history.clear();
-        queue.clear();
-    } else {
-        history.push_back(prev.front.clone());
-        while history.len() > MAX_HISTORY {
-            history.pop_front();
-        }
-    }
-}
+use crate::prompt::{build_user_prompt, parse_actions, Mode, PromptInput, WINDOW_SIZE};
 
 /// The trained policy.
 pub struct PolicyAgent {
@@ -498,72 +306,10 @@ impl Agent for PolicyAgent {
     }
 }
 
-/// The model directory a `--checkpoint` path names (see [`PolicyAgent::load`]).
-pub fn model_dir_of(path: &Path) -> Result<std::path::PathBuf> {
-    use crate::navmodel::SPEC_FILE;
-    use crate::train::checkpoint::CheckpointDir;
-    let step = if path.is_file() && path.file_name().is_some_and(|n| n == "latest") {
-        // The pointer names a step directory beside it.
-        let root = path.parent().unwrap_or(Path::new("."));
-        CheckpointDir::new(root).latest()?
-    } else if path.join(SPEC_FILE).exists() || path.join("model").join(SPEC_FILE).exists() {
-        Some(path.to_path_buf())
-    } else if path.join("latest").is_file() {
-        CheckpointDir::new(path).latest()?
-    } else if path.join("checkpoints").is_dir() {
-        CheckpointDir::new(path.join("checkpoints")).latest()?
-    } else {
-        Some(path.to_path_buf())
-    };
-    let step = step.with_context(|| format!("{}: no complete checkpoint", path.display()))?;
-    Ok(if step.join(SPEC_FILE).exists() {
-        step
-    } else {
-        step.join("model")
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::navmodel::ModelSpec;
-
-    /// `--checkpoint` accepts a step, its model directory, the `latest` pointer, the
-    /// checkpoints directory and the run directory; the last three mean the newest step.
-    #[test]
-    fn checkpoint_paths_resolve_to_a_model_directory() -> Result<()> {
-        let tmp = tempfile::tempdir()?;
-        let ckpts = tmp.path().join("run/checkpoints");
-        for step in ["step-00000002", "step-00000004"] {
-            std::fs::create_dir_all(ckpts.join(step).join("model"))?;
-            std::fs::write(
-                ckpts
-                    .join(step)
-                    .join("model")
-                    .join(crate::navmodel::SPEC_FILE),
-                "{}",
-            )?;
-        }
-        std::fs::write(ckpts.join("latest"), "step-00000004\n")?;
-        let newest = ckpts.join("step-00000004/model");
-        for p in [
-            ckpts.join("latest"),
-            ckpts.clone(),
-            tmp.path().join("run"),
-            ckpts.join("step-00000004"),
-            newest.clone(),
-        ] {
-            assert_eq!(model_dir_of(&p)?, newest, "{}", p.display());
-        }
-        assert_eq!(
-            model_dir_of(&ckpts.join("step-00000002"))?,
-            ckpts.join("step-00000002/model")
-        );
-        std::fs::write(ckpts.join("latest"), "step-00000009\n")?;
-        let e = format!("{:#}", model_dir_of(&ckpts).unwrap_err());
-        assert!(e.contains("step-00000009"), "{e}");
-        Ok(())
-    }
 
     /// An explicit-CoT agent files every call's answer with the step it was made at; a non-CoT
     /// agent files none.

@@ -1,159 +1,9 @@
-//! The LH-VLN metrics exactly as `utils/metrics.py::NavigationMetrics` computes them and as
-//! `train.py::validate_one_epoch` feeds them: SR, OSR, SPL (in steps), NE, ISR (micro-average, or
-//! the paper's macro-average by switch), CSR, CGT (weights `gt_step`), TAR (D_s = 1 m) and the
-//! challenge score `0.4 TAR + 0.2 (ISR + CSR + CGT)`, in the buckets `result`, `2`/`3`/`4`,
-//! `spot`/`stretch` and `step`.
+//! The accumulator of one bucket, mirroring upstream's `NavigationMetrics` lists, and the
+//! metrics it computes: SR, OSR, SPL, NE, ISR, CSR, CGT, TAR and the challenge score.
 
-use std::collections::BTreeMap;
+use serde::{Deserialize, Serialize};
 
-use anyhow::bail;
-use serde::{Deserialize, Deserializer, Serialize, Serializer};
-
-use crate::episode::{EpisodeKind, Robot};
-
-/// Largest step count a record may hold (per entry; sums of a record stay far from overflow).
-pub const MAX_COUNT: i64 = 1_000_000_000;
-
-/// One episode's outcome: one line of `results.jsonl` (spec `lhvln.md` section 3.1).
-///
-/// Non-finite distances (an unreachable target) are written as `null` and read back as `+inf`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpisodeRecord {
-    /// Episode id.
-    pub episode: String,
-    /// `lh` or `step`.
-    pub kind: EpisodeKind,
-    /// `spot` or `stretch`.
-    pub robot: Robot,
-    /// Per subtask: stopped within 1 m (geodesic).
-    pub successes: Vec<bool>,
-    /// Per subtask: within 1 m after some action during the stage.
-    pub oracle_successes: Vec<bool>,
-    /// Steps used per attempted stage.
-    pub navigation_steps: Vec<i64>,
-    /// Geodesic distance at each stop, plus one at budget exhaustion.
-    #[serde(serialize_with = "ser_dists", deserialize_with = "de_dists")]
-    pub navigation_errors: Vec<f64>,
-    /// Expert steps per subtask.
-    pub gt_step: Vec<i64>,
-    /// Geodesic distance from the start of each attempted stage to its target.
-    #[serde(serialize_with = "ser_dists", deserialize_with = "de_dists")]
-    pub gt_path: Vec<f64>,
-    /// Extra fields (APS timing, agent notes, ...); kept, ignored by the metrics.
-    #[serde(flatten)]
-    pub extra: serde_json::Map<String, serde_json::Value>,
-}
-
-fn ser_dists<S: Serializer>(v: &[f64], s: S) -> Result<S::Ok, S::Error> {
-    s.collect_seq(
-        v.iter()
-            .map(|x| if x.is_finite() { Some(*x) } else { None }),
-    )
-}
-
-fn de_dists<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
-    Ok(Vec::<Option<f64>>::deserialize(d)?
-        .into_iter()
-        .map(|x| x.unwrap_or(f64::INFINITY))
-        .collect())
-}
-
-impl EpisodeRecord {
-    /// Checks what a record of the evaluation loop can be, so that no impossible record is
-    /// scored: at least one subtask; per-subtask lists of one length; per-stage lists no longer
-    /// than the subtasks; counts within `0..=MAX_COUNT` (sums cannot overflow); distances
-    /// non-negative (`null`, an unreachable target, reads as `+inf` and is kept, as upstream).
-    pub fn validate(&self) -> anyhow::Result<()> {
-        let n = self.successes.len();
-        if n == 0 {
-            bail!(
-                "episode {:?}: no subtasks (successes is empty)",
-                self.episode
-            );
-        }
-        for (field, len) in [
-            ("navigation_steps", self.navigation_steps.len()),
-            ("navigation_errors", self.navigation_errors.len()),
-            ("gt_path", self.gt_path.len()),
-        ] {
-            if len > n {
-                bail!(
-                    "episode {:?}: {field} has {len} entries for {n} subtasks",
-                    self.episode
-                );
-            }
-        }
-        for (field, v) in [
-            ("navigation_steps", &self.navigation_steps),
-            ("gt_step", &self.gt_step),
-        ] {
-            if let Some((i, x)) = v
-                .iter()
-                .enumerate()
-                .find(|(_, x)| !(0..=MAX_COUNT).contains(*x))
-            {
-                bail!(
-                    "episode {:?}: {field}[{i}] = {x} is out of range (0..={MAX_COUNT})",
-                    self.episode
-                );
-            }
-        }
-        for (field, v) in [
-            ("navigation_errors", &self.navigation_errors),
-            ("gt_path", &self.gt_path),
-        ] {
-            if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| x.is_nan() || **x < 0.0) {
-                bail!(
-                    "episode {:?}: {field}[{i}] = {x} is not a distance (must be >= 0)",
-                    self.episode
-                );
-            }
-        }
-        if self.oracle_successes.len() != n || self.gt_step.len() != n {
-            bail!(
-                "episode {:?}: successes, oracle_successes and gt_step have different lengths ({n}, {}, {})",
-                self.episode,
-                self.oracle_successes.len(),
-                self.gt_step.len()
-            );
-        }
-        if self.navigation_errors.len() < self.gt_path.len() {
-            bail!(
-                "episode {:?}: navigation_errors has {} entries, fewer than gt_path's {}",
-                self.episode,
-                self.navigation_errors.len(),
-                self.gt_path.len()
-            );
-        }
-        if n > 0 && self.gt_step.iter().sum::<i64>() == 0 {
-            bail!(
-                "episode {:?}: gt_step sums to 0 (CGT weights undefined)",
-                self.episode
-            );
-        }
-        Ok(())
-    }
-
-    /// The metric buckets this record feeds, as `train.py` does: LH tasks go to `result`, the
-    /// subtask count and the robot; step tasks to `step`.
-    pub fn buckets(&self) -> Vec<String> {
-        match self.kind {
-            EpisodeKind::Lh => vec![
-                self.successes.len().to_string(),
-                robot_name(self.robot).to_string(),
-                "result".to_string(),
-            ],
-            EpisodeKind::Step => vec!["step".to_string()],
-        }
-    }
-}
-
-fn robot_name(r: Robot) -> &'static str {
-    match r {
-        Robot::Spot => "spot",
-        Robot::Stretch => "stretch",
-    }
-}
+use super::EpisodeRecord;
 
 /// How ISR averages over episodes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -463,85 +313,8 @@ pub fn challenge_score(tar: f64, isr: f64, csr: f64, cgt: f64) -> f64 {
     0.4 * tar + 0.2 * isr + 0.2 * csr + 0.2 * cgt
 }
 
-/// The bucket accumulators over a set of records (buckets with no episode are absent).
-pub fn accumulate<'a>(
-    records: impl IntoIterator<Item = &'a EpisodeRecord>,
-) -> BTreeMap<String, NavigationMetrics> {
-    let mut out: BTreeMap<String, NavigationMetrics> = BTreeMap::new();
-    for r in records {
-        for b in r.buckets() {
-            out.entry(b).or_default().add_record(r);
-        }
-    }
-    out
-}
-
-/// Computes every non-empty bucket (`result`, `2`, `3`, `4`, `spot`, `stretch`, `step`).
-pub fn compute_buckets(
-    records: &[EpisodeRecord],
-    mode: IsrMode,
-) -> BTreeMap<String, BucketMetrics> {
-    accumulate(records)
-        .into_iter()
-        .map(|(k, m)| (k, m.compute(mode)))
-        .collect()
-}
-
-/// Display order of buckets: `result`, subtask counts ascending, `spot`, `stretch`, `step`, rest
-/// (sort by this key).
-pub fn bucket_rank(name: &str) -> (u32, u64, String) {
-    match name {
-        "result" => (0, 0, String::new()),
-        "spot" => (2, 0, String::new()),
-        "stretch" => (3, 0, String::new()),
-        "step" => (4, 0, String::new()),
-        n => match n.parse::<u64>() {
-            Ok(k) => (1, k, String::new()),
-            Err(_) => (5, 0, n.to_string()),
-        },
-    }
-}
-
-/// A plain-text table: rates in percent, NE in metres, one row per bucket.
-pub fn format_table(buckets: &BTreeMap<String, BucketMetrics>) -> String {
-    let mut names: Vec<&String> = buckets.keys().collect();
-    names.sort_by_key(|n| bucket_rank(n));
-    let mut s = format!(
-        "{:<8} {:>8} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}\n",
-        "bucket",
-        "episodes",
-        "SR%",
-        "OSR%",
-        "SPL%",
-        "NE(m)",
-        "ISR%",
-        "CSR%",
-        "CGT%",
-        "TAR%",
-        "score%"
-    );
-    for n in names {
-        let m = &buckets[n];
-        s.push_str(&format!(
-            "{:<8} {:>8} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>7.2}\n",
-            n,
-            m.episodes,
-            100.0 * m.sr,
-            100.0 * m.osr,
-            100.0 * m.spl,
-            m.ne,
-            100.0 * m.isr,
-            100.0 * m.csr,
-            100.0 * m.cgt,
-            100.0 * m.tar,
-            100.0 * m.score
-        ));
-    }
-    s
-}
-
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
 
     fn bucket(eps: &[(&[bool], &[f64])]) -> NavigationMetrics {
@@ -562,7 +335,7 @@ mod tests {
         m
     }
 
-    fn close(a: f64, b: f64) {
+    pub(in crate::metrics) fn close(a: f64, b: f64) {
         assert!((a - b).abs() < 1e-4, "{a} vs {b}");
     }
 
@@ -622,65 +395,5 @@ mod tests {
         assert_eq!(tar_term(0.0, 0.0), 1.0);
         assert_eq!(tar_term(2.0, 0.0), 0.0);
         assert!(tar_term(f64::INFINITY, 5.0).is_nan());
-    }
-
-    fn rec(kind: EpisodeKind, robot: Robot, s: &[bool]) -> EpisodeRecord {
-        EpisodeRecord {
-            episode: "e".into(),
-            kind,
-            robot,
-            successes: s.to_vec(),
-            oracle_successes: vec![true; s.len()],
-            navigation_steps: vec![20; s.len()],
-            navigation_errors: vec![0.5; s.len()],
-            gt_step: vec![10; s.len()],
-            gt_path: vec![4.0; s.len()],
-            extra: Default::default(),
-        }
-    }
-
-    #[test]
-    fn buckets_spl_ne_score() {
-        let recs = vec![
-            rec(EpisodeKind::Lh, Robot::Spot, &[true, true]),
-            rec(EpisodeKind::Lh, Robot::Stretch, &[true, false, true]),
-            rec(EpisodeKind::Step, Robot::Spot, &[true]),
-        ];
-        let b = compute_buckets(&recs, IsrMode::Micro);
-        let keys: Vec<&str> = b.keys().map(String::as_str).collect();
-        assert_eq!(keys, ["2", "3", "result", "spot", "step", "stretch"]);
-        assert_eq!(b["result"].episodes, 2);
-        close(b["result"].sr, 0.5);
-        close(b["result"].osr, 1.0);
-        // SPL: success 1 * 20 / max(20, 40) for the first, 0 for the second.
-        close(b["result"].spl, 0.25);
-        close(b["result"].ne, 0.5);
-        close(b["step"].tar, 1.0);
-        let r = b["result"];
-        close(r.score, 0.4 * r.tar + 0.2 * (r.isr + r.csr + r.cgt));
-        let t = format_table(&b);
-        let first_rows: Vec<&str> = t
-            .lines()
-            .skip(1)
-            .map(|l| l.split_whitespace().next().unwrap())
-            .collect();
-        assert_eq!(first_rows, ["result", "2", "3", "spot", "stretch", "step"]);
-    }
-
-    #[test]
-    fn record_json_round_trip_with_infinity_and_extras() {
-        let mut r = rec(EpisodeKind::Lh, Robot::Spot, &[false, false]);
-        r.navigation_errors = vec![f64::INFINITY, 2.0];
-        r.extra.insert("aps".into(), serde_json::json!(3.5));
-        let line = serde_json::to_string(&r).unwrap();
-        assert!(line.contains("\"navigation_errors\":[null,2.0]"), "{line}");
-        let back: EpisodeRecord = serde_json::from_str(&line).unwrap();
-        assert_eq!(back, r);
-        let bad: Result<EpisodeRecord, _> =
-            serde_json::from_str(&line.replace("\"lh\"", "\"long\""));
-        assert!(bad.is_err());
-        let mut short = r.clone();
-        short.gt_step.pop();
-        assert!(short.validate().is_err());
     }
 }
