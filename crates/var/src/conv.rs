@@ -1,21 +1,24 @@
-//! 2-D convolution that runs inference on the CPU as im2col + gemm, a block of output rows at a
-//! time.
+//! 2-D convolution for CPU inference: Winograd F(2x2, 3x3) or a direct AVX-512 kernel, else
+//! im2col + gemm, a block of output rows at a time.
 //!
 //! candle 0.11's CPU `conv2d` is a direct loop nest (no im2col), which made VQ-VAE encoding 3x
 //! slower than PyTorch. Inference (no gradient tracked through the weights or the input) on a
-//! CPU f32 tensor unrolls a block of output rows' patches into a `[C * K * K, rows * OW]`
-//! matrix (one row per kernel tap, sized to stay in the core's L2 cache) and multiplies the
-//! weights with it straight into the NCHW output. The zero padding of `Downsample`, the
-//! residual add after a block and the phi mix of the quantizer are folded into the same pass
-//! ([`Conv2d::forward_padded`], [`Conv2d::forward_add`], [`Conv2d::forward_mix`]). Everything
-//! else (training the domain tokenizer, other devices) keeps candle's ops, which have a
-//! backward.
+//! CPU f32 tensor runs a block of output rows at a time, sized to stay in the core's L2 cache:
+//! on CPUs with AVX-512, 3x3 stride-1 kernels over at least 16 channels and 32 columns take
+//! [`crate::winograd`] (2.25x fewer products), the other stride-1 ones [`crate::direct`]; the
+//! rest (1x1, strided, other CPUs) unrolls the block's patches into a `[C * K * K, rows * OW]`
+//! matrix (one row per kernel tap) and multiplies the weights with it straight into the NCHW
+//! output. The zero padding of `Downsample`, the residual add after a block and the phi mix
+//! of the quantizer are folded into the same pass ([`Conv2d::forward_padded`],
+//! [`Conv2d::forward_add`], [`Conv2d::forward_mix`]). Everything else (training the domain
+//! tokenizer, other devices) keeps candle's ops, which have a backward.
 
-use crate::threads;
+use crate::{direct, threads, winograd};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Module, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::cell::RefCell;
 use std::mem::MaybeUninit;
+use std::sync::{Arc, OnceLock};
 
 /// A convolution with its stride and padding (state-dict keys `weight`, `bias`).
 #[derive(Clone, Debug)]
@@ -23,6 +26,7 @@ pub struct Conv2d {
     inner: candle_nn::Conv2d,
     stride: usize,
     padding: usize,
+    packed: Arc<PackedWeights>,
 }
 
 /// Zero padding added around a convolution's input, on top of the convolution's own.
@@ -58,6 +62,7 @@ impl Conv2d {
             stride: cfg.stride,
             padding: cfg.padding,
             inner,
+            packed: Arc::default(),
         }
     }
 
@@ -146,18 +151,62 @@ impl Conv2d {
                 return Ok(None);
             }
         }
+        let geom = Geometry {
+            c,
+            h,
+            w: wd,
+            k,
+            s,
+            top: p + pad.top,
+            left: p + pad.left,
+            oh,
+            ow,
+        };
+        let forced = FORCE.with(|f| f.get());
+        // Strided kernels stay on im2col + gemm, which measured faster than the direct kernel's
+        // phase-split loads there.
+        let kernel = if geom.is_pointwise()
+            || !direct::supported()
+            || forced == Forced::Gemm
+            || (geom.s > 1 && forced == Forced::No)
+        {
+            Kernel::Gemm
+        } else if winograd::applies(&geom) && forced == Forced::No {
+            // 3x3 stride-1 kernels take Winograd's fewer products.
+            Kernel::Winograd
+        } else {
+            Kernel::Direct
+        };
+        let packed = match kernel {
+            Kernel::Gemm => Arc::default(),
+            Kernel::Direct => self
+                .packed
+                .direct
+                .get_or_init(|| {
+                    let wt = w.flatten_all().and_then(|w| w.to_vec1());
+                    Arc::new(wt.map_or_else(
+                        |_| Vec::new(),
+                        |wt| direct::pack_weights(&wt, oc, c * k * k),
+                    ))
+                })
+                .clone(),
+            Kernel::Winograd => {
+                self.packed
+                    .winograd
+                    .get_or_init(|| {
+                        let wt = w.flatten_all().and_then(|w| w.to_vec1());
+                        Arc::new(wt.map_or_else(
+                            |_| Vec::new(),
+                            |wt| winograd::transform_weights(&wt, oc, c),
+                        ))
+                    })
+                    .clone()
+            }
+        };
         let op = ConvOp {
-            geom: Geometry {
-                c,
-                h,
-                w: wd,
-                k,
-                s,
-                top: p + pad.top,
-                left: p + pad.left,
-                oh,
-                ow,
-            },
+            geom,
+            kernel,
+            packed,
             oc,
             bias: match self.inner.bias() {
                 Some(b) => Some(b.to_vec1()?),
@@ -210,6 +259,33 @@ const BLOCK_ELEMS: usize = 1 << 18;
 /// 1 and 16 MB measured the same.
 const SHIFTED_ELEMS: usize = 1 << 20;
 
+/// The same for the staged input rows of [`direct::conv_rows`] (1 MB).
+const DIRECT_ELEMS: usize = 1 << 18;
+
+/// The same for a Winograd block's staged rows and transformed tiles (2 MB, the L2 cache: a
+/// 256-pixel row of tiles at 160 channels takes it all).
+const WINOGRAD_ELEMS: usize = 1 << 19;
+
+/// Tiles (2x2 outputs) a Winograd block has at least, where the image has them: each block
+/// reads all the transformed weights once.
+const WINOGRAD_TILES: usize = 512;
+
+/// Which kernels a thread's convolutions may take (tests compare them).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Forced {
+    /// The fastest that applies.
+    No,
+    /// The direct kernel, not Winograd (strided kernels included).
+    #[cfg_attr(not(test), allow(dead_code))]
+    Direct,
+    /// im2col + gemm.
+    Gemm,
+}
+
+thread_local! {
+    static FORCE: std::cell::Cell<Forced> = const { std::cell::Cell::new(Forced::No) };
+}
+
 thread_local! {
     /// Each thread's column buffer, reused across calls: every element a block uses is written
     /// by [`Geometry::im2col_rows`] first, so it is never cleared.
@@ -218,16 +294,16 @@ thread_local! {
 
 /// The shape of one image's convolution (`top`/`left`: zero rows/columns before the input).
 #[derive(Debug, Clone, Copy)]
-struct Geometry {
-    c: usize,
-    h: usize,
-    w: usize,
-    k: usize,
-    s: usize,
-    top: usize,
-    left: usize,
-    oh: usize,
-    ow: usize,
+pub(crate) struct Geometry {
+    pub(crate) c: usize,
+    pub(crate) h: usize,
+    pub(crate) w: usize,
+    pub(crate) k: usize,
+    pub(crate) s: usize,
+    pub(crate) top: usize,
+    pub(crate) left: usize,
+    pub(crate) oh: usize,
+    pub(crate) ow: usize,
 }
 
 impl Geometry {
@@ -351,6 +427,28 @@ struct ConvOp {
     oc: usize,
     bias: Option<Vec<f32>>,
     epilogue: Epilogue,
+    /// The weights as the chosen kernel reads them (empty for im2col + gemm).
+    kernel: Kernel,
+    packed: Arc<Vec<f32>>,
+}
+
+/// The kernel of one call.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Kernel {
+    /// im2col (or shifted rows, or the input itself for 1x1) and gemm.
+    Gemm,
+    /// [`direct::conv_rows`].
+    Direct,
+    /// [`winograd::conv_rows`].
+    Winograd,
+}
+
+/// A convolution's weights packed for the direct and Winograd kernels, made on first use
+/// (inference weights are not variables, so they never change).
+#[derive(Debug, Default)]
+struct PackedWeights {
+    direct: OnceLock<Arc<Vec<f32>>>,
+    winograd: OnceLock<Arc<Vec<f32>>>,
 }
 
 impl ConvOp {
@@ -367,9 +465,16 @@ impl ConvOp {
             candle_core::bail!("conv2d: the residual does not match the output");
         }
         let threads = threads::available();
+        // Every kernel but the 1x1 one (whose input is already its columns) runs directly where
+        // the CPU has AVX-512.
+        let (direct, wino) = (self.kernel != Kernel::Gemm, self.kernel == Kernel::Winograd);
+        let packed = &self.packed[..];
+        if direct && packed.is_empty() {
+            candle_core::bail!("conv2d: the weights could not be packed");
+        }
         // Stride-1 convolutions that keep the width take the shifted copies, with the weights
         // regrouped per kernel row: `[K (ky), OC, C * K (c, kx)]`.
-        let shifted: Vec<f32> = if g.is_shifted() {
+        let shifted: Vec<f32> = if !direct && g.is_shifted() {
             let k = g.k;
             let mut v = Vec::with_capacity(oc * taps);
             for ky in 0..k {
@@ -386,6 +491,21 @@ impl ConvOp {
         };
         let mut rows = if g.is_pointwise() {
             g.oh
+        } else if wino {
+            // Whole tile rows (2 output rows) whose buffers fit the budget, or enough tiles
+            // to pay for streaming the transformed weights once per block.
+            let mut rows = 2;
+            while rows + 2 <= g.oh.next_multiple_of(2)
+                && (winograd::block_len(&g, oc, rows + 2) <= WINOGRAD_ELEMS
+                    || rows / 2 * g.ow / 2 < WINOGRAD_TILES)
+            {
+                rows += 2;
+            }
+            rows
+        } else if direct {
+            // Staged input rows that fit the budget, as output rows.
+            let row = direct::Staging::new(&g, 1).row() * g.c;
+            ((DIRECT_ELEMS / row).saturating_sub(g.k) / g.s + 1).clamp(1, g.oh)
         } else if g.is_shifted() {
             (SHIFTED_ELEMS / (g.c * g.k * g.w))
                 .saturating_sub(g.k - 1)
@@ -396,6 +516,10 @@ impl ConvOp {
         if threads > 1 && n < threads {
             // Fewer images than threads: at least one block per thread.
             rows = rows.min(g.oh.div_ceil(threads.div_ceil(n)));
+            if wino {
+                // Blocks start on a tile row.
+                rows = rows.next_multiple_of(2);
+            }
         }
         let per_image = g.oh.div_ceil(rows);
         let mut out: Vec<f32> = Vec::with_capacity(out_len);
@@ -412,73 +536,110 @@ impl ConvOp {
                 // SAFETY: `base + o * plane + nb <= out_len`, inside the allocation.
                 unsafe { dst.get().add(base + o * plane) }
             };
-            for o in 0..oc {
-                let init = self.bias.as_ref().map_or(0.0, |b| b[o]);
-                // SAFETY: this task alone touches the segment; writing needs no initialised
-                // memory.
-                let seg = unsafe {
-                    std::slice::from_raw_parts_mut(segment(o) as *mut MaybeUninit<f32>, nb)
-                };
-                seg.fill(MaybeUninit::new(init));
-            }
-            // `out[OC, block] += lhs (OC x kk, row stride kk) · rhs (kk x nb, row stride rs)`.
-            let product = |lhs: &[f32], kk: usize, rhs: &[f32], rs: usize| {
-                // The operand views must lie inside their slices: this keeps the call sound.
-                assert!(lhs.len() >= oc * kk && rhs.len() > (kk - 1) * rs + nb - 1);
-                // SAFETY: lhs and rhs lie inside their slices (asserted above), and the
-                // destination rows `o * plane + (0..nb)` past `base` are this block's
-                // initialised segments.
-                unsafe {
-                    gemm::gemm(
-                        oc,
-                        nb,
-                        kk,
-                        dst.get().add(base),
-                        1,
-                        plane as isize,
-                        true,
-                        lhs.as_ptr(),
-                        1,
-                        kk as isize,
-                        rhs.as_ptr(),
-                        1,
-                        rs as isize,
-                        1.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
-                    )
-                }
-            };
-            if g.is_pointwise() {
-                product(wt, taps, &xi[p0..], plane);
-            } else {
-                let len = if shifted.is_empty() {
-                    taps * nb
-                } else {
-                    g.c * g.k * (oy1 - oy0 + g.k - 1) * g.w
-                };
+            if wino {
                 COLS.with(|buf| {
-                    let mut buf = buf.borrow_mut();
-                    if buf.len() < len {
-                        buf.resize(len, 0.0);
-                    }
-                    let cols = &mut buf[..len];
-                    if shifted.is_empty() {
-                        g.im2col_rows(xi, oy0, oy1, cols);
-                        product(wt, taps, cols, nb);
-                    } else {
-                        // One product per kernel row `ky`: its input rows start `ky` rows
-                        // into each `(c, kx)` plane of the shifted copies.
-                        g.shifted_rows(xi, oy0, oy1, cols);
-                        let (kk, rs) = (g.c * g.k, len / (g.c * g.k));
-                        for ky in 0..g.k {
-                            product(&shifted[ky * oc * kk..], kk, &cols[ky * g.w..], rs);
-                        }
+                    // SAFETY: as for the direct kernel below; `oy0` is even (whole tile rows).
+                    unsafe {
+                        winograd::conv_rows(
+                            &g,
+                            xi,
+                            packed,
+                            oc,
+                            self.bias.as_deref(),
+                            (oy0, oy1),
+                            segment(0),
+                            plane,
+                            &mut buf.borrow_mut(),
+                        )
                     }
                 });
+            } else if direct {
+                COLS.with(|buf| {
+                    // SAFETY: the block's segments are this task's alone (see `segment`); the
+                    // weights are packed for `oc` channels; `direct` implies AVX-512F.
+                    unsafe {
+                        direct::conv_rows(
+                            &g,
+                            xi,
+                            packed,
+                            oc,
+                            self.bias.as_deref(),
+                            (oy0, oy1),
+                            segment(0),
+                            plane,
+                            &mut buf.borrow_mut(),
+                        )
+                    }
+                });
+            } else {
+                for o in 0..oc {
+                    let init = self.bias.as_ref().map_or(0.0, |b| b[o]);
+                    // SAFETY: this task alone touches the segment; writing needs no initialised
+                    // memory.
+                    let seg = unsafe {
+                        std::slice::from_raw_parts_mut(segment(o) as *mut MaybeUninit<f32>, nb)
+                    };
+                    seg.fill(MaybeUninit::new(init));
+                }
+                // `out[OC, block] += lhs (OC x kk, row stride kk) · rhs (kk x nb, row stride rs)`.
+                let product = |lhs: &[f32], kk: usize, rhs: &[f32], rs: usize| {
+                    // The operand views must lie inside their slices: this keeps the call sound.
+                    assert!(lhs.len() >= oc * kk && rhs.len() > (kk - 1) * rs + nb - 1);
+                    // SAFETY: lhs and rhs lie inside their slices (asserted above), and the
+                    // destination rows `o * plane + (0..nb)` past `base` are this block's
+                    // initialised segments.
+                    unsafe {
+                        gemm::gemm(
+                            oc,
+                            nb,
+                            kk,
+                            dst.get().add(base),
+                            1,
+                            plane as isize,
+                            true,
+                            lhs.as_ptr(),
+                            1,
+                            kk as isize,
+                            rhs.as_ptr(),
+                            1,
+                            rs as isize,
+                            1.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            gemm::Parallelism::None,
+                        )
+                    }
+                };
+                if g.is_pointwise() {
+                    product(wt, taps, &xi[p0..], plane);
+                } else {
+                    let len = if shifted.is_empty() {
+                        taps * nb
+                    } else {
+                        g.c * g.k * (oy1 - oy0 + g.k - 1) * g.w
+                    };
+                    COLS.with(|buf| {
+                        let mut buf = buf.borrow_mut();
+                        if buf.len() < len {
+                            buf.resize(len, 0.0);
+                        }
+                        let cols = &mut buf[..len];
+                        if shifted.is_empty() {
+                            g.im2col_rows(xi, oy0, oy1, cols);
+                            product(wt, taps, cols, nb);
+                        } else {
+                            // One product per kernel row `ky`: its input rows start `ky` rows
+                            // into each `(c, kx)` plane of the shifted copies.
+                            g.shifted_rows(xi, oy0, oy1, cols);
+                            let (kk, rs) = (g.c * g.k, len / (g.c * g.k));
+                            for ky in 0..g.k {
+                                product(&shifted[ky * oc * kk..], kk, &cols[ky * g.w..], rs);
+                            }
+                        }
+                    });
+                }
             }
             for o in 0..oc {
                 // SAFETY: the segment is this task's and initialised above.
@@ -642,6 +803,67 @@ mod tests {
                     d < 1e-4,
                     "k{k} s{s} p{p} {h}x{w} bias {bias}: differs by {d}"
                 );
+            }
+        }
+        Ok(())
+    }
+
+    /// `f` with this thread's convolutions forced onto `path`.
+    fn forced<R>(path: Forced, f: impl FnOnce() -> R) -> R {
+        FORCE.with(|g| g.set(path));
+        let r = f();
+        FORCE.with(|g| g.set(Forced::No));
+        r
+    }
+
+    fn on_gemm<R>(f: impl FnOnce() -> R) -> R {
+        forced(Forced::Gemm, f)
+    }
+
+    /// The direct kernel agrees with im2col + gemm (and candle) on every kernel shape it takes:
+    /// odd sizes, rows narrower and wider than a vector, a short last tile of positions,
+    /// channels past the last full tile of four, strides 2 and 3, folded padding; on one and
+    /// two threads.
+    #[test]
+    fn direct_matches_the_gemm_path() -> Result<()> {
+        let pad = Padding {
+            bottom: 1,
+            right: 1,
+            ..Default::default()
+        };
+        for (k, s, p, cin, cout, h, w) in [
+            (3, 1, 1, 5, 7, 9, 11),
+            (3, 1, 1, 3, 9, 17, 33),
+            (3, 1, 1, 6, 5, 1, 64),
+            (3, 1, 1, 4, 6, 9, 47),
+            (3, 1, 0, 3, 4, 6, 40),
+            (3, 1, 1, 64, 5, 5, 203),
+            (3, 1, 0, 2, 2, 3, 4),
+            (3, 1, 1, 1, 1, 1, 1),
+            (5, 1, 2, 3, 6, 8, 19),
+            (3, 2, 0, 4, 6, 10, 7),
+            (3, 2, 1, 3, 4, 8, 9),
+            (3, 2, 0, 8, 5, 34, 40),
+            (2, 2, 0, 3, 3, 6, 6),
+            (3, 3, 1, 2, 5, 11, 13),
+        ] {
+            let c = conv(k, s, p, cin, cout);
+            let x = uniform((2, cin, h, w), (k * 31 + cin * 7 + h * w) as u64)?;
+            let reference = c.inner.forward(&x)?;
+            let gemm = on_gemm(|| c.forward(&x))?;
+            for threads in [1, 2] {
+                // Winograd where it applies, and the direct kernel everywhere.
+                let fast = on_threads(threads, || c.forward(&x))?;
+                let direct = on_threads(threads, || forced(Forced::Direct, || c.forward(&x)))?;
+                for y in [fast, direct] {
+                    let d = max_diff(&y, &gemm)?.max(max_diff(&y, &reference)?);
+                    assert!(d < 1e-4, "k{k} s{s} p{p} {h}x{w}: differs by {d}");
+                }
+            }
+            if s == 2 && p == 0 {
+                let direct = c.forward_padded(&x, pad)?;
+                let gemm = on_gemm(|| c.forward_padded(&x, pad))?;
+                assert!(max_diff(&direct, &gemm)? < 1e-4, "padded k{k} {h}x{w}");
             }
         }
         Ok(())

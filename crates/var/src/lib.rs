@@ -11,6 +11,7 @@ pub mod bench;
 pub mod check;
 pub mod config;
 pub mod conv;
+mod direct;
 pub mod generate;
 pub mod image_io;
 pub mod norm;
@@ -24,6 +25,7 @@ pub mod transformer;
 pub mod vae;
 pub mod vqvae;
 pub mod weights;
+mod winograd;
 
 pub use config::{VarConfig, VqVaeConfig, DEFAULT_PATCH_NUMS};
 pub use image_io::Preprocess;
