@@ -406,59 +406,68 @@ impl CustomOp3 for FusedAttention {
         };
         let w = d + 1;
         let mut out = vec![0f32; b * h * l * w];
-        let rep = h / dims.hkv;
-        // One task per (item, head, tile of query rows); outputs never overlap.
-        let tasks: Vec<(usize, usize, usize)> = (0..b * h)
-            .flat_map(|bh| {
-                (0..l.div_ceil(TILE)).map(move |ti| (bh, ti * TILE, l.min(ti * TILE + TILE)))
-            })
+        let (hkv, rep) = (dims.hkv, h / dims.hkv);
+        let n_tiles = l.div_ceil(TILE);
+        // One task per (item, kv head, tile of query rows), over the `rep` query heads that
+        // share the kv head: their rows stacked into one product with the tile's keys and one
+        // with its values, so each K and V block is packed for gemm once instead of `rep`
+        // times. A task's output is `rep` disjoint runs of rows, handed out in memory order.
+        let mut outs: Vec<Vec<&mut [f32]>> = (0..b * hkv * n_tiles)
+            .map(|_| Vec::with_capacity(rep))
             .collect();
-        let mut chunks: Vec<&mut [f32]> = Vec::with_capacity(tasks.len());
         let mut rest: &mut [f32] = &mut out;
-        for &(_, t0, t1) in &tasks {
-            let (c, r) = rest.split_at_mut((t1 - t0) * w);
-            chunks.push(c);
-            rest = r;
+        for bh in 0..b * h {
+            let unit = (bh / h) * hkv + (bh % h) / rep;
+            for ti in 0..n_tiles {
+                let rows = l.min(ti * TILE + TILE) - ti * TILE;
+                let (c, r) = std::mem::take(&mut rest).split_at_mut(rows * w);
+                outs[unit * n_tiles + ti].push(c);
+                rest = r;
+            }
         }
-        tasks
-            .into_par_iter()
-            .zip(chunks)
-            .for_each(|((bh, t0, t1), o)| {
-                let (bi, head) = (bh / h, bh % h);
-                let (ko, vo) = (
-                    bi * kst[0] + (head / rep) * kst[1],
-                    bi * vst[0] + (head / rep) * vst[1],
-                );
-                let keys = tile_keys(&self.spans, bi, t0, t1);
-                let (rows, nk) = (t1 - t0, keys.len());
-                if nk == 0 {
+        outs.into_par_iter().enumerate().for_each(|(task, mut o)| {
+            let (unit, ti) = (task / n_tiles, task % n_tiles);
+            let (bi, g) = (unit / hkv, unit % hkv);
+            let (t0, t1) = (ti * TILE, l.min(ti * TILE + TILE));
+            let (ko, vo) = (bi * kst[0] + g * kst[1], bi * vst[0] + g * vst[1]);
+            let keys = tile_keys(&self.spans, bi, t0, t1);
+            let (rows, nk) = (t1 - t0, keys.len());
+            if nk == 0 {
+                for head in o.iter_mut() {
                     for i in 0..rows {
-                        o[i * w + d] = f32::NEG_INFINITY;
+                        head[i * w + d] = f32::NEG_INFINITY;
                     }
-                    return;
                 }
-                let qt = &q[(bh * l + t0) * d..(bh * l + t1) * d];
-                let kt = &k[ko + keys.start * d..ko + keys.end * d];
-                let vt = &v[vo + keys.start * d..vo + keys.end * d];
-                // S = Q K^T (K^T: element (c, j) = kt[j * d + c]).
-                let mut sc = mul_a_bt(qt, kt, (rows, nk, d), self.scale, false);
-                tile_probs(&mut sc, &self.spans, bi, t0, &keys, None, &mut |t, lse| {
-                    o[(t - t0) * w + d] = lse;
+                return;
+            }
+            // The tile's query rows of the group's heads, `rep * rows x d`.
+            let first = bi * h + g * rep;
+            let q_rows = |hh: usize| &q[((first + hh) * l + t0) * d..((first + hh) * l + t1) * d];
+            let stacked: Vec<f32>;
+            let qt = if rep == 1 {
+                q_rows(0)
+            } else {
+                stacked = (0..rep).flat_map(|hh| q_rows(hh).iter().copied()).collect();
+                &stacked
+            };
+            let kt = &k[ko + keys.start * d..ko + keys.end * d];
+            let vt = &v[vo + keys.start * d..vo + keys.end * d];
+            // S = Q K^T (K^T: element (c, j) = kt[j * d + c]).
+            let mut sc = mul_a_bt(qt, kt, (rep * rows, nk, d), self.scale, false);
+            for (head, s) in o.iter_mut().zip(sc.chunks_mut(rows * nk)) {
+                tile_probs(s, &self.spans, bi, t0, &keys, None, &mut |t, lse| {
+                    head[(t - t0) * w + d] = lse;
                 });
-                // O = P V, written into the first d columns of each output row.
-                matmul(
-                    (rows, d, nk),
-                    o,
-                    w,
-                    false,
-                    &sc,
-                    (nk, 1),
-                    vt,
-                    (d, 1),
-                    1.0,
-                    false,
-                );
-            });
+            }
+            // O = P V for the stacked rows, then each head's rows into the first d columns
+            // of its output rows.
+            let pv = mul_a_b(&sc, vt, (rep * rows, d, nk), 1.0, false);
+            for (head, ph) in o.iter_mut().zip(pv.chunks(rows * d)) {
+                for (orow, prow) in head.chunks_mut(w).zip(ph.chunks(d)) {
+                    orow[..d].copy_from_slice(prow);
+                }
+            }
+        });
         Ok((CpuStorage::F32(out), Shape::from((b, h, l, w))))
     }
 
@@ -708,6 +717,8 @@ mod tests {
             (1, 2, 150, 16),
             (1, 1, 150, 16),
         );
+        // Four query heads stacked per kv head, two items, two kv heads, three tiles.
+        check(AttnSpans::causal(2, 130, 0), (2, 8, 130, 8), (2, 2, 130, 8));
     }
 
     /// Keys and values read in place from a larger buffer (a KV cache narrowed to its filled
@@ -743,6 +754,12 @@ mod tests {
             (1, 1, 163, 8),
         );
         check(AttnSpans::windows(&[4, 4, 3]), (1, 2, 11, 8), (1, 2, 11, 8));
+        // Windows across tiles with three query heads per kv head.
+        check(
+            AttnSpans::windows(&[64, 64, 20]),
+            (1, 3, 148, 8),
+            (1, 1, 148, 8),
+        );
         // A shared prefix of 4 keys plus each branch's own causal range.
         let spans: Vec<[u32; 4]> = (0..10u32)
             .map(|t| {

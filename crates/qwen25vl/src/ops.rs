@@ -31,11 +31,11 @@ pub fn upcast(dt: DType) -> DType {
 /// HF `Qwen2RMSNorm`: normalise in f32, cast back to the input dtype, then multiply by `weight`.
 pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64, mode: ForwardMode) -> Result<Tensor> {
     match mode {
+        // The fused op in inference too: rows split over rayon's threads (candle's runs on its
+        // one element-wise thread, see `runtime::tune`), and the same bits as training.
+        _ if crate::fused::enabled(x) => crate::fused::rms_norm(x, weight, eps),
         ForwardMode::Inference if x.dtype() == DType::F32 && x.is_contiguous() => {
             candle_nn::ops::rms_norm(x, weight, eps as f32)
-        }
-        ForwardMode::Differentiable if crate::fused::enabled(x) => {
-            crate::fused::rms_norm(x, weight, eps)
         }
         _ => {
             let dt = x.dtype();

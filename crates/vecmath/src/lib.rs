@@ -203,7 +203,6 @@ pub fn matmul(
     if m == 0 || n == 0 {
         return;
     }
-    let last = |rs: usize, cs: usize, r: usize, c: usize| (r - 1) * rs + (c - 1) * cs;
     if k == 0 {
         if !accumulate {
             for i in 0..m {
@@ -212,10 +211,48 @@ pub fn matmul(
         }
         return;
     }
-    // The views must lie inside their slices: this keeps the unchecked kernel below sound.
-    assert!(last(dst_rs, 1, m, n) < dst.len());
-    assert!(last(lhs_rs, lhs_cs, m, k) < lhs.len());
-    assert!(last(rhs_rs, rhs_cs, k, n) < rhs.len());
+    // The view must lie inside its slice: this keeps the unchecked kernel below sound.
+    assert!(view_end(dst_rs, 1, m, n) <= dst.len());
+    // SAFETY: `dst` is borrowed mutably (no alias of the inputs) and holds the whole view.
+    unsafe {
+        gemm_into(
+            (m, n, k),
+            dst.as_mut_ptr(),
+            dst_rs,
+            accumulate,
+            (lhs, (lhs_rs, lhs_cs)),
+            (rhs, (rhs_rs, rhs_cs)),
+            beta,
+            parallel,
+        )
+    }
+}
+
+/// One past the last index of an `r x c` view with strides `(rs, cs)` (`r, c > 0`).
+fn view_end(rs: usize, cs: usize, r: usize, c: usize) -> usize {
+    (r - 1) * rs + (c - 1) * cs + 1
+}
+
+/// The kernel call behind [`matmul`] and [`new_product`], for `m, n, k > 0`: checks that the
+/// operand views lie inside their slices and picks the parallelism.
+///
+/// # Safety
+/// `dst` must be valid for writes over the `m x n` view of row stride `dst_rs` and must not
+/// alias the operands; with `accumulate` it must also be initialised (without it gemm only
+/// writes it, so it may be uninitialised memory).
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_into(
+    (m, n, k): (usize, usize, usize),
+    dst: *mut f32,
+    dst_rs: usize,
+    accumulate: bool,
+    (lhs, (lhs_rs, lhs_cs)): (&[f32], (usize, usize)),
+    (rhs, (rhs_rs, rhs_cs)): (&[f32], (usize, usize)),
+    beta: f32,
+    parallel: bool,
+) {
+    assert!(view_end(lhs_rs, lhs_cs, m, k) <= lhs.len());
+    assert!(view_end(rhs_rs, rhs_cs, k, n) <= rhs.len());
     let threads = rayon::current_num_threads();
     // Below about 2^18 multiply-adds a product is done before the threads would have started.
     let parallelism = if parallel && threads > 1 && m * n * k >= 1 << 18 {
@@ -223,14 +260,14 @@ pub fn matmul(
     } else {
         gemm::Parallelism::None
     };
-    // SAFETY: every index the kernel touches is inside the slices (checked above), and `dst`
-    // is borrowed mutably and does not alias the inputs.
+    // SAFETY: the operand views lie inside their slices (checked above); `dst` is the
+    // caller's to vouch for.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst,
             1,
             dst_rs as isize,
             accumulate,
@@ -273,30 +310,28 @@ pub fn mul_at_b(a: &[f32], b: &[f32], dims: Dims, beta: f32, parallel: bool) -> 
     new_product(dims, (a, (1, dims.0)), (b, (dims.1, 1)), beta, parallel)
 }
 
-/// [`matmul`] into a new zeroed row-major `m x n` matrix; operands are a slice and its
-/// `(row, column)` strides.
+/// [`matmul`] into a new row-major `m x n` matrix; operands are a slice and its
+/// `(row, column)` strides. The matrix is not zero-filled first: gemm writes every element
+/// without reading it (a memset pass saved on every product of a step).
 #[inline]
 fn new_product(
     dims: Dims,
-    (lhs, lhs_strides): (&[f32], (usize, usize)),
-    (rhs, rhs_strides): (&[f32], (usize, usize)),
+    lhs: (&[f32], (usize, usize)),
+    rhs: (&[f32], (usize, usize)),
     beta: f32,
     parallel: bool,
 ) -> Vec<f32> {
-    let (m, n, _) = dims;
-    let mut dst = vec![0f32; m * n];
-    matmul(
-        dims,
-        &mut dst,
-        n,
-        false,
-        lhs,
-        lhs_strides,
-        rhs,
-        rhs_strides,
-        beta,
-        parallel,
-    );
+    let (m, n, k) = dims;
+    if m == 0 || n == 0 || k == 0 {
+        return vec![0f32; m * n];
+    }
+    let mut dst: Vec<f32> = Vec::with_capacity(m * n);
+    // SAFETY: the allocation holds the whole `m x n` view; without `accumulate` gemm writes
+    // every element of it and reads none, so all `m * n` are initialised after the call.
+    unsafe {
+        gemm_into(dims, dst.as_mut_ptr(), n, false, lhs, rhs, beta, parallel);
+        dst.set_len(m * n);
+    }
     dst
 }
 
@@ -411,6 +446,31 @@ mod tests {
             assert_eq!(got.len(), m * n, "{name}: size");
             for (g, w) in got.iter().zip(&want) {
                 assert!((g - w).abs() <= 1e-5, "{name}: {g} vs {w}");
+            }
+        }
+    }
+
+    /// The new-matrix products leave their output unfilled before gemm writes it: run them on
+    /// memory that just held NaN (freed right before, so the allocator hands it back), over
+    /// several k blocks and with the threads on, and compare with a naive product.
+    #[test]
+    fn new_products_write_every_element_of_unfilled_memory() {
+        let (m, n, k) = (67usize, 130usize, 600usize);
+        let val = |i: usize| ((i * 31 % 23) as f32 - 11.0) * 0.05;
+        let a: Vec<f32> = (0..m * k).map(val).collect(); // m x k
+        let bt: Vec<f32> = (0..n * k).map(|i| val(i + 5)).collect(); // n x k
+        for parallel in [false, true] {
+            drop(std::hint::black_box(vec![f32::NAN; m * n]));
+            let got = mul_a_bt(&a, &bt, (m, n, k), 1.0, parallel);
+            for (ij, g) in got.iter().enumerate() {
+                let (i, j) = (ij / n, ij % n);
+                let want: f64 = (0..k)
+                    .map(|c| a[i * k + c] as f64 * bt[j * k + c] as f64)
+                    .sum();
+                assert!(
+                    (*g as f64 - want).abs() <= 1e-3,
+                    "({i}, {j}): {g} vs {want}"
+                );
             }
         }
     }
