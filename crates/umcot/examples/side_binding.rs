@@ -1,10 +1,11 @@
 //! Can the tiny policy learn on which side a named object is? A synthetic probe of the skill
 //! the arena's first actions need, with nothing else to learn:
 //! `cargo run --release -p umcot --example side_binding -- OUT_DIR [bind|side|colour|word|hue|mix] [STEPS] [IMAGE_SIDE]
-//! [vision|novision] [TRAIN_SAMPLES] [SEED] [LR]` (`vision`: LoRA on the vision tower too,
+//! [vision|novision] [TRAIN_SAMPLES] [SEED] [LR] [LORA_R]` (`vision`: LoRA on the vision tower too,
 //! `model.lora_vision`; `TRAIN_SAMPLES` defaults to 2000; `SEED`, default 0, seeds the training
 //! samples, the model and the trainer, the held-out samples stay the same; `LR`, the peak
-//! learning rate, defaults to 2e-3).
+//! learning rate, defaults to 2e-3; `LORA_R`, the adapters' rank, defaults to the tiny preset's
+//! 32, with alpha twice the rank: 64 is full rank on the 64-wide language model).
 //!
 //! Each sample's three views are a grey, noisy room; one view holds a square of the named
 //! object's colour, and in `bind` and `colour` the other two hold squares of other objects'
@@ -145,7 +146,7 @@ fn write_store(dir: &Path, n: usize, seed: u64, probe: Probe) -> Result<()> {
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let out = PathBuf::from(args.get(1).context(
-        "usage: OUT_DIR [bind|side|colour|word|hue|mix] [STEPS] [IMAGE_SIDE] [vision|novision] [TRAIN_SAMPLES] [SEED] [LR]",
+        "usage: OUT_DIR [bind|side|colour|word|hue|mix] [STEPS] [IMAGE_SIDE] [vision|novision] [TRAIN_SAMPLES] [SEED] [LR] [LORA_R]",
     )?);
     let probe = match args.get(2).map(String::as_str) {
         None | Some("bind") => Probe::Bind,
@@ -166,6 +167,12 @@ fn main() -> Result<()> {
     // before this argument existed).
     let seed: u64 = args.get(7).map(|s| s.parse()).transpose()?.unwrap_or(0);
     let lr: f64 = args.get(8).map(|s| s.parse()).transpose()?.unwrap_or(2e-3);
+    let tiny = ModelSpec::tiny(seed);
+    let lora_r: usize = args
+        .get(9)
+        .map(|s| s.parse())
+        .transpose()?
+        .unwrap_or(tiny.lora_r);
     let (train_dir, test_dir) = (out.join("train_store"), out.join("test_store"));
     write_store(&train_dir, train_samples, 1 + 1000 * seed, probe)?;
     let held_out = if probe == Probe::Mix {
@@ -178,7 +185,9 @@ fn main() -> Result<()> {
         model: ModelSpec {
             image_side,
             lora_vision,
-            ..ModelSpec::tiny(seed)
+            lora_r,
+            lora_alpha: 2.0 * lora_r as f64,
+            ..tiny
         },
         data: DataConfig {
             samples: train_dir,
@@ -210,7 +219,7 @@ fn main() -> Result<()> {
         right += usize::from(best == truth);
     }
     println!(
-        "seed {seed}, lr {lr}, {} steps on {train_samples} samples, image side {image_side}, lora_vision {lora_vision}, {}: held-out first-action accuracy {:.3} (chance 0.333), loss {:.3} -> {:.3}",
+        "seed {seed}, lr {lr}, lora_r {lora_r}, {} steps on {train_samples} samples, image side {image_side}, lora_vision {lora_vision}, {}: held-out first-action accuracy {:.3} (chance 0.333), loss {:.3} -> {:.3}",
         steps,
         format!("{probe:?}").to_lowercase(),
         right as f64 / store.len() as f64,
