@@ -184,32 +184,7 @@ impl Conv2d {
         } else {
             Kernel::Direct
         };
-        let packed = match kernel {
-            Kernel::Gemm => Arc::default(),
-            Kernel::Direct => self
-                .packed
-                .direct
-                .get_or_init(|| {
-                    let wt = w.flatten_all().and_then(|w| w.to_vec1());
-                    Arc::new(wt.map_or_else(
-                        |_| Vec::new(),
-                        |wt| direct::pack_weights(&wt, oc, c * k * k),
-                    ))
-                })
-                .clone(),
-            Kernel::Winograd => {
-                self.packed
-                    .winograd
-                    .get_or_init(|| {
-                        let wt = w.flatten_all().and_then(|w| w.to_vec1());
-                        Arc::new(wt.map_or_else(
-                            |_| Vec::new(),
-                            |wt| winograd::transform_weights(&wt, oc, c),
-                        ))
-                    })
-                    .clone()
-            }
-        };
+        let packed = self.packed.for_kernel(kernel, w, (oc, c, k))?;
         let op = ConvOp {
             geom,
             kernel,

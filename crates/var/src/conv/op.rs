@@ -3,7 +3,7 @@
 
 use super::{contiguous_f32, Epilogue, Geometry};
 use crate::{direct, threads, winograd};
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::cell::RefCell;
 use std::mem::MaybeUninit;
@@ -85,6 +85,32 @@ pub(super) enum Kernel {
 pub(super) struct PackedWeights {
     pub(super) direct: OnceLock<Arc<Vec<f32>>>,
     pub(super) winograd: OnceLock<Arc<Vec<f32>>>,
+}
+
+impl PackedWeights {
+    /// The weights `w` `[OC, C, K, K]` as `kernel` reads them, made on the first call (empty for
+    /// im2col + gemm, which reads `w` itself); an error reading `w` is returned, not cached.
+    pub(super) fn for_kernel(
+        &self,
+        kernel: Kernel,
+        w: &Tensor,
+        (oc, c, k): (usize, usize, usize),
+    ) -> Result<Arc<Vec<f32>>> {
+        let cell = match kernel {
+            Kernel::Gemm => return Ok(Arc::default()),
+            Kernel::Direct => &self.direct,
+            Kernel::Winograd => &self.winograd,
+        };
+        if let Some(p) = cell.get() {
+            return Ok(p.clone());
+        }
+        let wt: Vec<f32> = w.flatten_all()?.to_vec1()?;
+        let p = Arc::new(match kernel {
+            Kernel::Winograd => winograd::transform_weights(&wt, oc, c),
+            _ => direct::pack_weights(&wt, oc, c * k * k),
+        });
+        Ok(cell.get_or_init(|| p).clone())
+    }
 }
 
 impl ConvOp {
