@@ -1,4 +1,4 @@
-//! Helpers of the `umcot::prepare` integration tests (`umcot_prepare.rs`): a tiny embedded dataset, a deterministic
+//! Helpers of the `umcot::prepare` integration tests (`umcot_prepare/`): a tiny embedded dataset, a deterministic
 //! stand-in VAR encoder, a local OpenAI-compatible HTTP server, and an independent re-derivation
 //! of the official slicing rule straight from the step folders on disk.
 

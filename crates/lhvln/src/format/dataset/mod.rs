@@ -1,76 +1,26 @@
 //! Reading an LH-VLN dataset directory (`task/`, `step_task/`, `episode_task/`) and building
-//! evaluable [`Episode`]s, split by scene (train < 700, val 700-799, test >= 800).
+//! evaluable [`Episode`](crate::episode::Episode)s, split by scene (train < 700, val 700-799,
+//! test >= 800).
+//!
+//! The files: `split` (the scene splits), `episodes` (building the episodes); this one holds
+//! the directory's listing and the reading of its task folders, trajectories and task files.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 use rayon::prelude::*;
 
-use super::episode_task::{segments, EpisodeFile, StepTask};
+use super::episode_task::{EpisodeFile, StepTask};
 use super::io::{read_json, read_json_gz};
 use super::names::StepFolder;
 use super::task::{TaskConfig, TaskRecord};
 use super::writer::trial_dir;
 use crate::env::Pose;
-use crate::episode::{Episode, EpisodeKind, Target};
 
-/// A scene split of the benchmark (`split_by_scene: True`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Split {
-    /// Scene id < 700.
-    Train,
-    /// 700 <= scene id < 800.
-    Val,
-    /// Scene id >= 800 (HM3D val scenes, unseen).
-    Test,
-    /// Every scene.
-    All,
-}
+mod episodes;
+mod split;
 
-impl Split {
-    /// Whether a scene number belongs to the split.
-    pub fn contains(self, scene_number: u32) -> bool {
-        match self {
-            Split::Train => scene_number < 700,
-            Split::Val => (700..800).contains(&scene_number),
-            Split::Test => scene_number >= 800,
-            Split::All => true,
-        }
-    }
-
-    /// The split of a scene number (never `All`).
-    pub fn of(scene_number: u32) -> Split {
-        if scene_number < 700 {
-            Split::Train
-        } else if scene_number < 800 {
-            Split::Val
-        } else {
-            Split::Test
-        }
-    }
-}
-
-impl std::str::FromStr for Split {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> anyhow::Result<Split> {
-        Ok(match s {
-            "train" => Split::Train,
-            "val" | "valid" => Split::Val,
-            "test" => Split::Test,
-            "all" => Split::All,
-            _ => bail!("unknown split {s:?} (expected train, val, test or all)"),
-        })
-    }
-}
-
-/// The integer prefix of a scene id (`"00800-TEEsavR23oF"` gives 800).
-pub fn scene_number(scene: &str) -> anyhow::Result<u32> {
-    let digits: String = scene.chars().take_while(|c| c.is_ascii_digit()).collect();
-    digits
-        .parse()
-        .with_context(|| format!("scene id {scene:?} does not start with a number"))
-}
+pub use split::{scene_number, Split};
 
 /// One LH task folder `task/<batch>/<n>/<instruction>`.
 #[derive(Debug, Clone)]
@@ -361,53 +311,6 @@ impl Dataset {
             .map(|(b, p)| Ok((b, read_json_gz(&p)?)))
             .collect()
     }
-
-    /// Builds the evaluable episodes of a split: LH tasks from the task folders (or, when there
-    /// are none, from `episode_task`), then, if `with_step_tasks`, the step-by-step tasks.
-    pub fn episodes(&self, split: Split, with_step_tasks: bool) -> anyhow::Result<Vec<Episode>> {
-        let tasks = self.lh_tasks(split)?;
-        let mut gt_from_files: HashMap<(String, String), Vec<u32>> = HashMap::new();
-        let mut out = Vec::new();
-        if tasks.is_empty() || tasks.iter().any(|t| t.record.is_none()) {
-            for (batch, file) in self.episode_files()? {
-                for (key, entry) in file.entries {
-                    let c = &entry.lh_task.config;
-                    let gt = entry.lh_task.gt_step().with_context(|| {
-                        format!("episode_task/{batch}.json.gz, episode {key:?}")
-                    })?;
-                    gt_from_files.insert((c.scene.clone(), c.task_instruction.clone()), gt.clone());
-                    if tasks.is_empty() && split.contains(scene_number(&c.scene)?) {
-                        let targets = c.targets().with_context(|| {
-                            format!("episode_task/{batch}.json.gz, episode {key:?}")
-                        })?;
-                        out.push(Episode {
-                            id: format!("{batch}/{key}"),
-                            kind: EpisodeKind::Lh,
-                            robot: c.robot,
-                            scene: c.scene.clone(),
-                            instruction: c.task_instruction.clone(),
-                            targets,
-                            gt_step: gt,
-                            start: None,
-                            expert_actions: None,
-                            task_dir: None,
-                        });
-                    }
-                }
-            }
-        }
-        let mut by_traj: HashMap<String, &TaskEntry> = HashMap::new();
-        for t in &tasks {
-            out.push(lh_episode(t, &gt_from_files)?);
-            by_traj.insert(format!("{}/success/trial_1", t.rel_dir), t);
-        }
-        if with_step_tasks {
-            for s in self.step_tasks(split)? {
-                out.push(step_episode(&s, &by_traj)?);
-            }
-        }
-        Ok(out)
-    }
 }
 
 /// Each step folder must carry the step and the action `task.json` gives its state (the
@@ -434,116 +337,4 @@ fn check_folders_match(
         }
     }
     Ok(())
-}
-
-fn lh_episode(
-    t: &TaskEntry,
-    gt_from_files: &HashMap<(String, String), Vec<u32>>,
-) -> anyhow::Result<Episode> {
-    let cfg_path = t.dir.join("config.json");
-    let targets = t
-        .config
-        .targets()
-        .with_context(|| format!("in {}", cfg_path.display()))?;
-    let (gt_step, start, expert) = match &t.record {
-        Some(r) => {
-            let rt = r.targets();
-            for (a, b) in rt.iter().zip(&targets) {
-                if a.category != b.category || a.region != b.region {
-                    bail!(
-                        "{}: target {}_{} disagrees with config.json's {}_{}",
-                        trial_dir(&t.dir).join("task.json").display(),
-                        a.category,
-                        a.region,
-                        b.category,
-                        b.region
-                    );
-                }
-            }
-            (r.gt_step(), r.start_pose(), Some(r.expert_actions()))
-        }
-        None => {
-            let gt = gt_from_files
-                .get(&(t.config.scene.clone(), t.config.task_instruction.clone()))
-                .cloned()
-                .with_context(|| {
-                    format!(
-                        "{}: no success/trial_1/task.json and no episode_task entry to take gt_step from",
-                        t.dir.display()
-                    )
-                })?;
-            (gt, None, None)
-        }
-    };
-    if gt_step.len() != targets.len() {
-        bail!(
-            "{}: gt_step has {} entries for {} targets",
-            t.dir.display(),
-            gt_step.len(),
-            targets.len()
-        );
-    }
-    Ok(Episode {
-        id: t.episode_id(),
-        kind: EpisodeKind::Lh,
-        robot: t.config.robot,
-        scene: t.config.scene.clone(),
-        instruction: t.config.task_instruction.clone(),
-        targets,
-        gt_step,
-        start,
-        expert_actions: expert,
-        task_dir: Some(t.rel_dir.clone()),
-    })
-}
-
-fn step_episode(
-    s: &StepTaskEntry,
-    by_traj: &HashMap<String, &TaskEntry>,
-) -> anyhow::Result<Episode> {
-    let st = &s.task;
-    let path = s.path.display();
-    // The trajectory path may be given relative to the data root or with a leading `data/..`.
-    let rel = st
-        .trajectory_path
-        .find("task/")
-        .map(|i| st.trajectory_path[i..].trim_end_matches('/').to_string())
-        .unwrap_or_else(|| st.trajectory_path.clone());
-    let lh = by_traj.get(&rel);
-    let region_name = lh
-        .and_then(|t| t.record.as_ref())
-        .and_then(|r| {
-            r.region
-                .iter()
-                .position(|x| *x == st.region[0])
-                .map(|i| r.region_name[i].clone())
-        })
-        .unwrap_or_default();
-    let expert = lh.and_then(|t| t.record.as_ref()).and_then(|r| {
-        segments(r)
-            .into_iter()
-            .find(|g| g.start == st.start && g.end == st.end)
-            .map(|g| g.actions)
-    });
-    let stem = s
-        .path
-        .file_stem()
-        .with_context(|| format!("{path}: no file name"))?
-        .to_string_lossy();
-    Ok(Episode {
-        id: format!("step/{}/{stem}", s.batch),
-        kind: EpisodeKind::Step,
-        robot: st.robot,
-        scene: st.scene.clone(),
-        instruction: st.task_instruction.clone(),
-        targets: vec![Target {
-            category: st.target[0].clone(),
-            region: st.region[0].clone(),
-            region_name,
-        }],
-        gt_step: st.gt_step(),
-        start: Some(st.start_pose()),
-        expert_actions: expert,
-        task_dir: lh.map(|t| t.rel_dir.clone()),
-    })
 }

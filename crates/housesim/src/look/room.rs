@@ -1,43 +1,8 @@
-//! Appearance: per-room-type wall and floor textures (precomputed 64x64 tiles) and per-category
-//! object colours and surface patterns, so that rooms and objects can be told apart from pixels.
+//! The rooms' appearance: the hand-designed style of each benchmark room type (a hashed one for
+//! other labels) and its precomputed wall and floor textures.
 
+use super::{hsv, jitter, noise, scale, Rgb, Texture, TEX};
 use crate::catalog::fnv1a;
-
-/// Texture side in texels (a power of two so lookups are masks).
-pub const TEX: usize = 64;
-/// Texels per metre of floor (the floor tile repeats every `TEX / FLOOR_TPM` metres).
-pub const FLOOR_TPM: f64 = 32.0;
-/// Texels per metre along a wall.
-pub const WALL_TPM: f64 = 32.0;
-
-/// An RGB colour.
-pub type Rgb = [u8; 3];
-
-/// A square RGB texture of `TEX x TEX` texels, row-major (a fixed-size array, so that masked
-/// lookups need no bounds check).
-#[derive(Debug, Clone)]
-pub struct Texture {
-    /// `TEX * TEX` texels.
-    pub texels: Box<[Rgb; TEX * TEX]>,
-}
-
-impl Texture {
-    fn from_fn(f: impl Fn(usize, usize) -> Rgb) -> Texture {
-        let mut texels = Box::new([[0u8; 3]; TEX * TEX]);
-        for v in 0..TEX {
-            for u in 0..TEX {
-                texels[v * TEX + u] = f(u, v);
-            }
-        }
-        Texture { texels }
-    }
-
-    /// The texel at `(u, v)`, wrapped.
-    #[inline(always)]
-    pub fn at(&self, u: usize, v: usize) -> Rgb {
-        self.texels[(v & (TEX - 1)) * TEX + (u & (TEX - 1))]
-    }
-}
 
 /// Floor patterns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -201,52 +166,6 @@ pub fn room_style(label: &str) -> RoomStyle {
     }
 }
 
-/// Integer hash noise in [0, 1) for texel coordinates.
-#[inline]
-fn noise(u: usize, v: usize, salt: u64) -> f64 {
-    let mut x = (u as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        ^ (v as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
-        ^ salt;
-    x ^= x >> 31;
-    x = x.wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x ^= x >> 29;
-    (x >> 11) as f64 / (1u64 << 53) as f64
-}
-
-/// Scales a colour's brightness.
-pub fn scale(c: Rgb, f: f64) -> Rgb {
-    [
-        (c[0] as f64 * f).round().clamp(0.0, 255.0) as u8,
-        (c[1] as f64 * f).round().clamp(0.0, 255.0) as u8,
-        (c[2] as f64 * f).round().clamp(0.0, 255.0) as u8,
-    ]
-}
-
-/// HSV (h in degrees, s and v in [0,1]) to RGB.
-pub fn hsv(h: f64, s: f64, v: f64) -> Rgb {
-    let c = v * s;
-    let hp = (h.rem_euclid(360.0)) / 60.0;
-    let x = c * (1.0 - (hp % 2.0 - 1.0).abs());
-    let (r, g, b) = match hp as u32 {
-        0 => (c, x, 0.0),
-        1 => (x, c, 0.0),
-        2 => (0.0, c, x),
-        3 => (0.0, x, c),
-        4 => (x, 0.0, c),
-        _ => (c, 0.0, x),
-    };
-    let m = v - c;
-    [
-        ((r + m) * 255.0).round() as u8,
-        ((g + m) * 255.0).round() as u8,
-        ((b + m) * 255.0).round() as u8,
-    ]
-}
-
-fn jitter(c: Rgb, n: f64, amount: f64) -> Rgb {
-    scale(c, 1.0 + (n - 0.5) * amount)
-}
-
 /// The floor texture of a style (tile repeats every 2 m).
 pub fn floor_texture(st: &RoomStyle) -> Texture {
     let (a, b) = (st.floor, st.floor2);
@@ -370,134 +289,6 @@ pub fn wall_texture(st: &RoomStyle) -> Texture {
     }
 }
 
-/// Surface pattern of an object category.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ObjPattern {
-    /// One colour.
-    Solid,
-    /// Horizontal stripes.
-    HStripes,
-    /// Vertical stripes.
-    VStripes,
-    /// Checkerboard.
-    Checker,
-    /// A framed panel (outer rim in the second colour).
-    Framed,
-}
-
-/// The look of an object category.
-#[derive(Debug, Clone, Copy)]
-pub struct ObjLook {
-    /// Main colour.
-    pub color: Rgb,
-    /// Second colour of the pattern.
-    pub color2: Rgb,
-    /// Colour of the top face.
-    pub top: Rgb,
-    /// Side pattern.
-    pub pattern: ObjPattern,
-}
-
-/// Hand-picked base colours for common categories; others are hashed from the name.
-fn base_color(category: &str) -> Option<Rgb> {
-    Some(match category {
-        "bed" => [236, 236, 250],
-        "couch" | "sofa" => [70, 90, 160],
-        "armchair" | "sofa chair" => [150, 40, 60],
-        "table" | "dining table" | "dinner table" | "coffee table" => [120, 74, 40],
-        "desk" | "computer desk" => [60, 60, 66],
-        "toilet" | "sink" | "washbasin" | "bathtub" => [250, 250, 250],
-        "refrigerator" | "washing machine" | "dishwasher" => [214, 220, 226],
-        "plant" | "decorative plant" | "flowerpot" => [40, 150, 50],
-        "tv" | "monitor" => [20, 20, 24],
-        "mirror" => [190, 214, 230],
-        "towel" => [250, 120, 160],
-        "book" => [200, 40, 40],
-        "lamp" => [250, 230, 120],
-        "pool table" => [20, 120, 50],
-        "fireplace" => [120, 60, 50],
-        "wardrobe" => [150, 100, 60],
-        "rug" | "carpet" => [150, 40, 40],
-        _ => return None,
-    })
-}
-
-/// The look of a category (deterministic in the name).
-pub fn object_look(category: &str) -> ObjLook {
-    let h = fnv1a(category);
-    let color = base_color(category).unwrap_or_else(|| {
-        let hue = (h % 360) as f64;
-        let sat = 0.55 + ((h >> 10) % 40) as f64 / 100.0;
-        let val = 0.55 + ((h >> 17) % 40) as f64 / 100.0;
-        hsv(hue, sat, val)
-    });
-    let pattern = match (h >> 24) % 6 {
-        0 | 1 => ObjPattern::Solid,
-        2 => ObjPattern::HStripes,
-        3 => ObjPattern::VStripes,
-        4 => ObjPattern::Checker,
-        _ => ObjPattern::Framed,
-    };
-    let pattern = match category {
-        "tv" | "monitor" | "mirror" | "picture" | "painting" => ObjPattern::Framed,
-        "bed" | "rug" | "carpet" => ObjPattern::HStripes,
-        "book" | "couch" | "sofa" => ObjPattern::VStripes,
-        _ => pattern,
-    };
-    let color2 = match pattern {
-        ObjPattern::Framed => scale(color, 0.45),
-        _ => {
-            let hue2 = ((h >> 32) % 360) as f64;
-            hsv(hue2, 0.5, 0.9)
-        }
-    };
-    ObjLook {
-        color,
-        color2,
-        top: scale(color, 1.2),
-        pattern,
-    }
-}
-
-impl ObjLook {
-    /// Side colour at face coordinates `u` (metres along the face) and `v` in [0, 1] (height).
-    #[inline]
-    pub fn side(&self, u: f64, v: f64) -> Rgb {
-        match self.pattern {
-            ObjPattern::Solid => self.color,
-            ObjPattern::HStripes => {
-                if ((v * 6.0) as i32) % 2 == 0 {
-                    self.color
-                } else {
-                    self.color2
-                }
-            }
-            ObjPattern::VStripes => {
-                if ((u * 10.0).floor() as i64).rem_euclid(2) == 0 {
-                    self.color
-                } else {
-                    self.color2
-                }
-            }
-            ObjPattern::Checker => {
-                let a = (u * 8.0).floor() as i64 + (v * 4.0) as i64;
-                if a.rem_euclid(2) == 0 {
-                    self.color
-                } else {
-                    self.color2
-                }
-            }
-            ObjPattern::Framed => {
-                if !(0.12..=0.88).contains(&v) {
-                    self.color2
-                } else {
-                    self.color
-                }
-            }
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -526,13 +317,5 @@ mod tests {
         let t = floor_texture(&room_style("Kitchen"));
         assert_eq!(t.texels.len(), TEX * TEX);
         assert_ne!(t.at(0, 0), t.at(20, 4));
-    }
-
-    #[test]
-    fn looks_are_deterministic() {
-        let a = object_look("vacuum cleaner");
-        let b = object_look("vacuum cleaner");
-        assert_eq!(a.color, b.color);
-        assert_ne!(object_look("towel").color, object_look("bed").color);
     }
 }
