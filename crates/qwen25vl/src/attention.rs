@@ -11,7 +11,7 @@
 //! Other devices and dtypes use [`attention_composed`]: the same spans turned into an additive
 //! mask over candle ops that have a backward (the CUDA build's path until a kernel exists).
 
-use crate::kernels::{exp_shifted, exp_shifted_sum, f32_slice, matmul, mul_a_b, mul_a_bt};
+use crate::kernels::{exp_shifted, exp_shifted_sum, f32_slice, matmul, mul_a_b, mul_a_bt, SyncPtr};
 use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -175,9 +175,55 @@ fn fused_rows(
     spans: &AttnSpans,
     scale: f64,
 ) -> Result<Option<Tensor>> {
+    check_shapes(q, k, v, spans)?;
+    let fused = q.device().is_cpu()
+        && q.dtype() == DType::F32
+        && k.dtype() == DType::F32
+        && v.dtype() == DType::F32;
+    if !fused {
+        return Ok(None);
+    }
+    let op = FusedAttention {
+        spans: spans.clone(),
+        scale: scale as f32,
+        merged: false,
+    };
+    Ok(Some(q.contiguous()?.apply_op3(
+        &row_blocks(k)?,
+        &row_blocks(v)?,
+        op,
+    )?))
+}
+
+/// [`attention_merged`] for inference: on CPU f32 the fused op writes each tile's rows
+/// straight into the merged `(B, L, H * D)` output (no log-sum-exp column, no zeroed output
+/// and no separate merge pass); no gradient flows through it. Elsewhere [`attention_merged`].
+pub fn attention_merged_infer(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    spans: &AttnSpans,
+    scale: f64,
+) -> Result<Tensor> {
+    if !(crate::fused::enabled(q) && k.dtype() == DType::F32 && v.dtype() == DType::F32) {
+        return attention_merged(q, k, v, spans, scale);
+    }
+    // The shape checks of the training op.
+    check_shapes(q, k, v, spans)?;
+    let op = FusedAttention {
+        spans: spans.clone(),
+        scale: scale as f32,
+        merged: true,
+    };
+    q.contiguous()?
+        .apply_op3_no_bwd(&row_blocks(k)?, &row_blocks(v)?, &op)
+}
+
+/// Checks that `q` `(B, H, L, D)`, `k`, `v` `(B, Hkv, Lk, D)` and `spans` fit together.
+fn check_shapes(q: &Tensor, k: &Tensor, v: &Tensor, spans: &AttnSpans) -> Result<()> {
     let (b, h, l, d) = q.dims4()?;
     let (kb, hkv, lk, kd) = k.dims4()?;
-    if kb != b || kd != d || v.dims() != k.dims() || h % hkv != 0 {
+    if kb != b || kd != d || v.dims() != k.dims() || hkv == 0 || h % hkv != 0 {
         candle_core::bail!(
             "attention: q {:?}, k {:?}, v {:?} do not fit together",
             q.dims(),
@@ -193,22 +239,7 @@ fn fused_rows(
             spans.keys
         );
     }
-    let fused = q.device().is_cpu()
-        && q.dtype() == DType::F32
-        && k.dtype() == DType::F32
-        && v.dtype() == DType::F32;
-    if !fused {
-        return Ok(None);
-    }
-    let op = FusedAttention {
-        spans: spans.clone(),
-        scale: scale as f32,
-    };
-    Ok(Some(q.contiguous()?.apply_op3(
-        &row_blocks(k)?,
-        &row_blocks(v)?,
-        op,
-    )?))
+    Ok(())
 }
 
 /// `t` `(B, Hkv, Lk, D)` as the fused forward reads it: every `(item, head)` block a run of
@@ -263,6 +294,9 @@ pub fn attention_composed(
 struct FusedAttention {
     spans: AttnSpans,
     scale: f32,
+    /// Inference: the output `(B, L, H * D)` with the heads merged, no log-sum-exp column
+    /// (so no backward).
+    merged: bool,
 }
 
 /// Query rows per tile: the tile's scores (`TILE x keys`) stay in cache.
@@ -377,6 +411,106 @@ fn tile_probs(
     }
 }
 
+/// The operands of the fused forward as it reads them: `q` contiguous, `k` and `v` from
+/// their blocks' start with the strides of the item and head axes ([`blocks_slice`]).
+struct TileSrc<'a> {
+    q: &'a [f32],
+    k: &'a [f32],
+    kst: [usize; 2],
+    v: &'a [f32],
+    vst: [usize; 2],
+}
+
+impl FusedAttention {
+    /// The output rows `P V` of one task, tile `ti` of the query rows of the `rep` heads that
+    /// share kv head `unit % hkv` of item `unit / hkv`, stacked head after head
+    /// (`rep * rows x d`), or `None` when the tile sees no key. The heads' rows go into one
+    /// product with the tile's keys and one with its values, so each K and V block is
+    /// packed for gemm once instead of `rep` times. `lse(head in group, row, lse)` receives
+    /// every row's log-sum-exp.
+    fn tile_output(
+        &self,
+        src: &TileSrc,
+        dims: &Dims,
+        unit: usize,
+        ti: usize,
+        lse: &mut dyn FnMut(usize, usize, f32),
+    ) -> Option<Vec<f32>> {
+        let Dims { h, l, d, hkv, .. } = *dims;
+        let rep = h / hkv;
+        let (bi, g) = (unit / hkv, unit % hkv);
+        let (t0, t1) = (ti * TILE, l.min(ti * TILE + TILE));
+        let (ko, vo) = (
+            bi * src.kst[0] + g * src.kst[1],
+            bi * src.vst[0] + g * src.vst[1],
+        );
+        let keys = tile_keys(&self.spans, bi, t0, t1);
+        let (rows, nk) = (t1 - t0, keys.len());
+        if nk == 0 {
+            return None;
+        }
+        // The tile's query rows of the group's heads, `rep * rows x d`.
+        let first = bi * h + g * rep;
+        let q_rows = |hh: usize| &src.q[((first + hh) * l + t0) * d..((first + hh) * l + t1) * d];
+        let stacked: Vec<f32>;
+        let qt = if rep == 1 {
+            q_rows(0)
+        } else {
+            stacked = (0..rep).flat_map(|hh| q_rows(hh).iter().copied()).collect();
+            &stacked
+        };
+        let kt = &src.k[ko + keys.start * d..ko + keys.end * d];
+        let vt = &src.v[vo + keys.start * d..vo + keys.end * d];
+        // S = Q K^T (K^T: element (c, j) = kt[j * d + c]).
+        let mut sc = mul_a_bt(qt, kt, (rep * rows, nk, d), self.scale, false);
+        for (hh, s) in sc.chunks_mut(rows * nk).enumerate() {
+            tile_probs(s, &self.spans, bi, t0, &keys, None, &mut |t, x| {
+                lse(hh, t, x)
+            });
+        }
+        Some(mul_a_b(&sc, vt, (rep * rows, d, nk), 1.0, false))
+    }
+
+    /// The inference forward: every task writes its heads' rows of its tile into the merged
+    /// `(B, L, H * D)` output, which starts unfilled (the tasks cover every element once).
+    fn forward_merged(&self, src: &TileSrc, dims: &Dims) -> Vec<f32> {
+        let Dims {
+            b, h, l, d, hkv, ..
+        } = *dims;
+        let rep = h / hkv;
+        let n_tiles = l.div_ceil(TILE);
+        let len = b * l * h * d;
+        let mut out: Vec<f32> = Vec::with_capacity(len);
+        let ptr = SyncPtr(out.as_mut_ptr());
+        (0..b * hkv * n_tiles).into_par_iter().for_each(|task| {
+            let (unit, ti) = (task / n_tiles, task % n_tiles);
+            let (bi, g) = (unit / hkv, unit % hkv);
+            let (t0, t1) = (ti * TILE, l.min(ti * TILE + TILE));
+            let pv = self.tile_output(src, dims, unit, ti, &mut |_, _, _| {});
+            for hh in 0..rep {
+                let head = g * rep + hh;
+                for t in t0..t1 {
+                    let at = ((bi * l + t) * h + head) * d;
+                    // SAFETY: row t of head `head` of item bi is written by this task only
+                    // (one task per item, kv group and tile), inside the allocation of `len`.
+                    let dst = unsafe { std::slice::from_raw_parts_mut(ptr.get().add(at), d) };
+                    match &pv {
+                        Some(pv) => {
+                            let r = (hh * (t1 - t0) + (t - t0)) * d;
+                            dst.copy_from_slice(&pv[r..r + d]);
+                        }
+                        // A tile that sees no key: rows of zeros, as the training op's.
+                        None => dst.fill(0.0),
+                    }
+                }
+            }
+        });
+        // SAFETY: the tasks above wrote all `len` elements.
+        unsafe { out.set_len(len) };
+        out
+    }
+}
+
 impl CustomOp3 for FusedAttention {
     fn name(&self) -> &'static str {
         "fused-attention"
@@ -404,14 +538,18 @@ impl CustomOp3 for FusedAttention {
             hkv: l2.dims()[1],
             lk: l2.dims()[2],
         };
+        let src = TileSrc { q, k, kst, v, vst };
+        if self.merged {
+            let out = self.forward_merged(&src, &dims);
+            return Ok((CpuStorage::F32(out), Shape::from((b, l, h * d))));
+        }
         let w = d + 1;
         let mut out = vec![0f32; b * h * l * w];
         let (hkv, rep) = (dims.hkv, h / dims.hkv);
         let n_tiles = l.div_ceil(TILE);
         // One task per (item, kv head, tile of query rows), over the `rep` query heads that
-        // share the kv head: their rows stacked into one product with the tile's keys and one
-        // with its values, so each K and V block is packed for gemm once instead of `rep`
-        // times. A task's output is `rep` disjoint runs of rows, handed out in memory order.
+        // share the kv head (see `tile_output`). A task's output is `rep` disjoint runs of
+        // rows, handed out in memory order.
         let mut outs: Vec<Vec<&mut [f32]>> = (0..b * hkv * n_tiles)
             .map(|_| Vec::with_capacity(rep))
             .collect();
@@ -427,44 +565,26 @@ impl CustomOp3 for FusedAttention {
         }
         outs.into_par_iter().enumerate().for_each(|(task, mut o)| {
             let (unit, ti) = (task / n_tiles, task % n_tiles);
-            let (bi, g) = (unit / hkv, unit % hkv);
-            let (t0, t1) = (ti * TILE, l.min(ti * TILE + TILE));
-            let (ko, vo) = (bi * kst[0] + g * kst[1], bi * vst[0] + g * vst[1]);
-            let keys = tile_keys(&self.spans, bi, t0, t1);
-            let (rows, nk) = (t1 - t0, keys.len());
-            if nk == 0 {
-                for head in o.iter_mut() {
-                    for i in 0..rows {
-                        head[i * w + d] = f32::NEG_INFINITY;
+            let t0 = ti * TILE;
+            let pv = self.tile_output(&src, &dims, unit, ti, &mut |hh, t, lse| {
+                o[hh][(t - t0) * w + d] = lse;
+            });
+            let rows = l.min(t0 + TILE) - t0;
+            match pv {
+                // Each head's rows into the first d columns of its output rows.
+                Some(pv) => {
+                    for (head, ph) in o.iter_mut().zip(pv.chunks(rows * d)) {
+                        for (orow, prow) in head.chunks_mut(w).zip(ph.chunks(d)) {
+                            orow[..d].copy_from_slice(prow);
+                        }
                     }
                 }
-                return;
-            }
-            // The tile's query rows of the group's heads, `rep * rows x d`.
-            let first = bi * h + g * rep;
-            let q_rows = |hh: usize| &q[((first + hh) * l + t0) * d..((first + hh) * l + t1) * d];
-            let stacked: Vec<f32>;
-            let qt = if rep == 1 {
-                q_rows(0)
-            } else {
-                stacked = (0..rep).flat_map(|hh| q_rows(hh).iter().copied()).collect();
-                &stacked
-            };
-            let kt = &k[ko + keys.start * d..ko + keys.end * d];
-            let vt = &v[vo + keys.start * d..vo + keys.end * d];
-            // S = Q K^T (K^T: element (c, j) = kt[j * d + c]).
-            let mut sc = mul_a_bt(qt, kt, (rep * rows, nk, d), self.scale, false);
-            for (head, s) in o.iter_mut().zip(sc.chunks_mut(rows * nk)) {
-                tile_probs(s, &self.spans, bi, t0, &keys, None, &mut |t, lse| {
-                    head[(t - t0) * w + d] = lse;
-                });
-            }
-            // O = P V for the stacked rows, then each head's rows into the first d columns
-            // of its output rows.
-            let pv = mul_a_b(&sc, vt, (rep * rows, d, nk), 1.0, false);
-            for (head, ph) in o.iter_mut().zip(pv.chunks(rows * d)) {
-                for (orow, prow) in head.chunks_mut(w).zip(ph.chunks(d)) {
-                    orow[..d].copy_from_slice(prow);
+                None => {
+                    for head in o.iter_mut() {
+                        for i in 0..rows {
+                            head[i * w + d] = f32::NEG_INFINITY;
+                        }
+                    }
                 }
             }
         });

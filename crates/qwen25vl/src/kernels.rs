@@ -130,10 +130,19 @@ fn init_rows(n: usize, out: usize, bias: Option<&[f32]>, residual: Option<&[f32]
     match (residual, bias) {
         (Some(r), None) => r.to_vec(),
         (Some(r), Some(b)) => {
-            let mut v = Vec::with_capacity(n * out);
-            for row in r.chunks(out) {
-                v.extend(row.iter().zip(b).map(|(&rr, &bb)| rr + bb));
+            assert!(
+                r.len() == n * out && b.len() == out,
+                "init_rows: shapes differ"
+            );
+            let mut v: Vec<f32> = Vec::with_capacity(n * out);
+            for (dst, row) in v.spare_capacity_mut()[..n * out]
+                .chunks_mut(out)
+                .zip(r.chunks(out))
+            {
+                vecmath::add_row_into(row, b, dst);
             }
+            // SAFETY: the loop wrote all `n` rows of `out` elements (`r` holds `n * out`).
+            unsafe { v.set_len(n * out) };
             v
         }
         (None, Some(b)) => {
@@ -158,51 +167,86 @@ pub fn linear_infer(
     x: &Tensor,
     residual: Option<&Tensor>,
 ) -> Result<Option<Tensor>> {
-    Ok(match linear_vec(lin, x, residual)? {
+    Ok(match linear_vec(lin, x, residual, true)? {
         Some((y, shape)) => Some(Tensor::from_vec(y, shape, x.device())?),
         None => None,
     })
 }
 
-/// `silu(x Gᵀ) * (x Uᵀ)` for the gate and up layers of a SwiGLU MLP in inference on CPU f32
-/// (see [`linear_infer`]), the product computed into the gate's buffer: the same arithmetic
-/// per element as [`crate::fused::swiglu`] on the two layers' outputs, without its zeroed
-/// output buffer. `None` where [`linear_infer`] does not apply.
+/// [`linear_infer`] without the layer's bias, `x Wᵀ (+ s (x Aᵀ) Bᵀ)`, for a caller that adds
+/// the bias in a pass of its own over the product (so the product's destination is not
+/// filled with it first). `None` where [`linear_infer`] does not apply.
+pub fn linear_infer_unbiased(lin: &crate::lora::LoraLinear, x: &Tensor) -> Result<Option<Tensor>> {
+    Ok(match linear_vec(lin, x, None, false)? {
+        Some((y, shape)) => Some(Tensor::from_vec(y, shape, x.device())?),
+        None => None,
+    })
+}
+
+/// `silu(x Gᵀ + bg) * (x Uᵀ + bu)` for the gate and up layers of a SwiGLU MLP in inference on
+/// CPU f32 (see [`linear_infer`]): both products written without a filled destination, then
+/// one pass that adds the biases and computes the product into the gate's buffer, with no
+/// buffer for the sigmoid. The same arithmetic per element as [`crate::fused::swiglu`] on
+/// the two layers' outputs. `None` where [`linear_infer`] does not apply.
 pub fn swiglu_infer(
     gate: &crate::lora::LoraLinear,
     up: &crate::lora::LoraLinear,
     x: &Tensor,
 ) -> Result<Option<Tensor>> {
     use rayon::prelude::*;
-    let Some((mut g, shape)) = linear_vec(gate, x, None)? else {
+    let Some((mut g, shape)) = linear_vec(gate, x, None, false)? else {
         return Ok(None);
     };
-    let Some((u, ushape)) = linear_vec(up, x, None)? else {
+    let Some((u, ushape)) = linear_vec(up, x, None, false)? else {
         return Ok(None);
     };
     if shape != ushape {
         candle_core::bail!("swiglu: gate {shape:?} and up {ushape:?} differ");
     }
-    // The chunking of the fused op, so that the vectorised `exp` sees the same runs.
-    const CHUNK: usize = 1 << 14;
-    g.par_chunks_mut(CHUNK)
-        .zip(u.par_chunks(CHUNK))
-        .for_each(|(gc, uc)| {
-            let mut sig: Vec<f32> = gc.iter().map(|&v| -v).collect();
-            exp_in_place(&mut sig);
-            for ((o, &e), &uu) in gc.iter_mut().zip(&sig).zip(uc) {
-                let s = 1.0 / (1.0 + e);
-                *o = s * (*o * uu);
+    let width = *shape.last().expect("a linear output has a last dimension");
+    let biases = swiglu_biases(gate, up, width)?;
+    // Whole rows per task (the biases repeat per row), about 2^14 elements each.
+    let rows = (1usize << 14).div_ceil(width.max(1)).max(1);
+    g.par_chunks_mut(rows * width)
+        .zip(u.par_chunks(rows * width))
+        .for_each(|(gc, uc)| match &biases {
+            Some((bg, bu)) => {
+                for (gr, ur) in gc.chunks_mut(width).zip(uc.chunks(width)) {
+                    vecmath::swiglu_bias_in_place(gr, ur, bg, bu);
+                }
             }
+            None => vecmath::swiglu_in_place(gc, uc),
         });
     Ok(Some(Tensor::from_vec(g, shape, x.device())?))
 }
 
-/// [`linear_infer`]'s result as its elements and shape.
+/// The gate's and up's biases as host rows of `width` (a missing one as zeros), or `None`
+/// when neither layer has one.
+fn swiglu_biases(
+    gate: &crate::lora::LoraLinear,
+    up: &crate::lora::LoraLinear,
+    width: usize,
+) -> Result<Option<(Vec<f32>, Vec<f32>)>> {
+    if gate.bias.is_none() && up.bias.is_none() {
+        return Ok(None);
+    }
+    let host = |b: &Option<Tensor>| -> Result<Vec<f32>> {
+        match b {
+            Some(b) if b.elem_count() == width => with_f32(b, "swiglu bias", |s| s.to_vec()),
+            Some(b) => candle_core::bail!("swiglu: bias {:?} for {width} outputs", b.dims()),
+            None => Ok(vec![0f32; width]),
+        }
+    };
+    Ok(Some((host(&gate.bias)?, host(&up.bias)?)))
+}
+
+/// [`linear_infer`]'s result as its elements and shape; `with_bias: false` leaves the bias
+/// out (the caller adds it).
 fn linear_vec(
     lin: &crate::lora::LoraLinear,
     x: &Tensor,
     residual: Option<&Tensor>,
+    with_bias: bool,
 ) -> Result<Option<(Vec<f32>, Vec<usize>)>> {
     let is_f32 = |t: &Tensor| t.device().is_cpu() && t.dtype() == candle_core::DType::F32;
     if !is_f32(x) || !is_f32(&lin.weight) || residual.is_some_and(|r| !is_f32(r)) {
@@ -241,13 +285,20 @@ fn linear_vec(
                 None => Ok(init_rows(n, out, b, None)),
             }
         };
-        let mut dst = match &lin.bias {
-            Some(b) => with_f32(b, "linear bias", |bs| init(Some(bs)))??,
-            None => init(None)?,
+        let bias = lin.bias.as_ref().filter(|_| with_bias);
+        let mut dst = match bias {
+            // Nothing to start from: gemm writes the product into unfilled memory (no
+            // zeroing pass), except for the few rows of the column-split path.
+            None if residual.is_none() && n >= GEMV_ROWS => {
+                with_f32(&lin.weight, "linear weight", |ws| {
+                    mul_a_bt(xs, ws, (n, out, inp), 1.0, parallel)
+                })?
+            }
+            Some(b) => product_onto(xs, &lin.weight, (n, out, inp), parallel, || {
+                with_f32(b, "linear bias", |bs| init(Some(bs)))?
+            })?,
+            None => product_onto(xs, &lin.weight, (n, out, inp), parallel, || init(None))?,
         };
-        with_f32(&lin.weight, "linear weight", |ws| {
-            linear_rows(xs, ws, (n, out, inp), &mut dst, parallel)
-        })?;
         if let Some(ad) = adapter {
             let (a, b) = (ad.a.as_tensor(), ad.b.as_tensor());
             let r = a.dim(0)?;
@@ -270,6 +321,22 @@ fn linear_vec(
         Ok(dst)
     })??;
     Ok(Some((y, od)))
+}
+
+/// `init() + x Wᵀ`: the destination `init` builds (bias rows, a residual, zeros) with the
+/// product of `x` and the row-major weight `w` accumulated into it ([`linear_rows`]).
+fn product_onto(
+    xs: &[f32],
+    w: &Tensor,
+    dims: (usize, usize, usize),
+    parallel: bool,
+    init: impl FnOnce() -> Result<Vec<f32>>,
+) -> Result<Vec<f32>> {
+    let mut dst = init()?;
+    with_f32(w, "linear weight", |ws| {
+        linear_rows(xs, ws, dims, &mut dst, parallel)
+    })?;
+    Ok(dst)
 }
 
 /// `residual + lin(x)` (or `lin(x)`): in inference on CPU f32 as [`linear_infer`], otherwise
@@ -300,7 +367,19 @@ pub(crate) fn linear_residual(
 /// [`crate::fused::rope_heads`] and [`crate::fused::split_heads`] on the narrowed parts, in
 /// one pass over `qkv` with no copy of the parts or the tables.
 pub fn qkv_heads(qkv: &Tensor, heads: usize, cos: &Tensor, sin: &Tensor) -> Result<[Tensor; 3]> {
-    use rayon::prelude::*;
+    qkv_heads_biased(qkv, None, heads, cos, sin)
+}
+
+/// [`qkv_heads`] of `qkv + bias` (`bias` `(3 * heads * d)`, added to each row before the
+/// rotation, as a product whose destination started as the bias rounds it): the product of
+/// [`linear_infer_unbiased`] and its layer's bias in one pass.
+pub fn qkv_heads_biased(
+    qkv: &Tensor,
+    bias: Option<&Tensor>,
+    heads: usize,
+    cos: &Tensor,
+    sin: &Tensor,
+) -> Result<[Tensor; 3]> {
     let (seq, w) = qkv.dims2()?;
     if heads == 0 || !w.is_multiple_of(3 * heads) {
         candle_core::bail!("qkv_heads: {w} columns do not split into 3 x {heads} heads");
@@ -313,40 +392,19 @@ pub fn qkv_heads(qkv: &Tensor, heads: usize, cos: &Tensor, sin: &Tensor) -> Resu
             sin.dims()
         );
     }
+    let bias = host_bias(bias, w, "qkv_heads")?;
     let hid = heads * d;
     let parts = with_f32s([qkv, cos, sin], "qkv_heads", |[x, c, s]| {
-        let mut outs = [
-            vec![0f32; seq * hid],
-            vec![0f32; seq * hid],
-            vec![0f32; seq * hid],
-        ];
-        let blocks: Vec<(usize, usize, &mut [f32])> = outs
-            .iter_mut()
-            .enumerate()
-            .flat_map(|(part, o)| {
-                o.chunks_mut(seq * d)
-                    .enumerate()
-                    .map(move |(h, blk)| (part, h, blk))
-            })
-            .collect();
-        let half = d / 2;
-        blocks.into_par_iter().for_each(|(part, h, blk)| {
-            let col = part * hid + h * d;
-            for (t, y) in blk.chunks_mut(d).enumerate() {
-                let xr = &x[t * w + col..t * w + col + d];
-                if part == 2 {
-                    y.copy_from_slice(xr);
-                    continue;
-                }
-                let (cr, sr) = (&c[t * d..(t + 1) * d], &s[t * d..(t + 1) * d]);
-                for j in 0..half {
-                    let (x1, x2) = (xr[j], xr[j + half]);
-                    y[j] = x1 * cr[j] - x2 * sr[j];
-                    y[j + half] = x2 * cr[j + half] + x1 * sr[j + half];
-                }
-            }
-        });
-        outs
+        let part = |i: usize, rot: Option<(&[f32], &[f32])>| {
+            let b = bias.as_deref().map(|b| &b[i * hid..(i + 1) * hid]);
+            let src = HeadRows {
+                rows: x,
+                width: w,
+                col: i * hid,
+            };
+            heads_from_rows(&src, b, (1, seq, heads, d), rot)
+        };
+        [part(0, Some((c, s))), part(1, Some((c, s))), part(2, None)]
     })?;
     let dev = qkv.device();
     let [q, k, v] = parts;
@@ -355,4 +413,100 @@ pub fn qkv_heads(qkv: &Tensor, heads: usize, cos: &Tensor, sin: &Tensor) -> Resu
         Tensor::from_vec(k, (1, heads, seq, d), dev)?,
         Tensor::from_vec(v, (1, heads, seq, d), dev)?,
     ])
+}
+
+/// The heads `(B, heads, L, D)` of a projection's rows `x + bias` (`x` `(B, L, heads * D)`),
+/// rotated by full-width tables `cos`, `sin` `(B, L, D)` when given, inference only: the
+/// same arithmetic per element as [`crate::fused::rope_heads`] (or
+/// [`crate::fused::split_heads`] without tables) on the biased rows, in one pass with no
+/// zeroed output and no copy of the tables.
+pub fn heads_infer(
+    x: &Tensor,
+    bias: Option<&Tensor>,
+    heads: usize,
+    rot: Option<(&Tensor, &Tensor)>,
+) -> Result<Tensor> {
+    let (b, l, w) = x.dims3()?;
+    if heads == 0 || !w.is_multiple_of(heads) {
+        candle_core::bail!("heads_infer: {w} columns do not split into {heads} heads");
+    }
+    let d = w / heads;
+    if let Some((c, s)) = rot {
+        if !d.is_multiple_of(2) || c.elem_count() != b * l * d || s.elem_count() != b * l * d {
+            candle_core::bail!(
+                "heads_infer: tables {:?} / {:?} for {b} x {l} rows of head width {d}",
+                c.dims(),
+                s.dims()
+            );
+        }
+    }
+    let bias = host_bias(bias, w, "heads_infer")?;
+    let y = with_f32(x, "heads_infer", |xs| -> Result<Vec<f32>> {
+        let src = HeadRows {
+            rows: xs,
+            width: w,
+            col: 0,
+        };
+        Ok(match rot {
+            Some((c, s)) => with_f32s([c, s], "heads_infer tables", |[c, s]| {
+                heads_from_rows(&src, bias.as_deref(), (b, l, heads, d), Some((c, s)))
+            })?,
+            None => heads_from_rows(&src, bias.as_deref(), (b, l, heads, d), None),
+        })
+    })??;
+    Tensor::from_vec(y, (b, heads, l, d), x.device())
+}
+
+/// A bias of `width` elements on the host, or an error naming `what`.
+fn host_bias(bias: Option<&Tensor>, width: usize, what: &str) -> Result<Option<Vec<f32>>> {
+    match bias {
+        Some(b) if b.elem_count() == width => Ok(Some(with_f32(b, what, |s| s.to_vec())?)),
+        Some(b) => candle_core::bail!("{what}: bias {:?} for {width} columns", b.dims()),
+        None => Ok(None),
+    }
+}
+
+/// Rows of `width` elements whose columns `col..` hold the heads that [`heads_from_rows`]
+/// reads.
+struct HeadRows<'a> {
+    rows: &'a [f32],
+    width: usize,
+    col: usize,
+}
+
+/// The heads `(B, heads, L, D)` of `src` plus `bias` (`heads * D`), rotated by `rot` (`cos`,
+/// `sin` `(B, L, D)`) when given: one task per (item, head) block, each written in full
+/// straight into unfilled memory.
+fn heads_from_rows(
+    src: &HeadRows,
+    bias: Option<&[f32]>,
+    (b, l, heads, d): (usize, usize, usize, usize),
+    rot: Option<(&[f32], &[f32])>,
+) -> Vec<f32> {
+    use rayon::prelude::*;
+    let len = b * heads * l * d;
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    out.spare_capacity_mut()[..len]
+        .par_chunks_mut(l * d)
+        .enumerate()
+        .for_each(|(bh, blk)| {
+            let (bi, h) = (bh / heads, bh % heads);
+            let col = src.col + h * d;
+            let bias = bias.map_or(&[][..], |v| &v[h * d..(h + 1) * d]);
+            for (t, y) in blk.chunks_mut(d).enumerate() {
+                let at = (bi * l + t) * src.width + col;
+                let xr = &src.rows[at..at + d];
+                match rot {
+                    Some((c, s)) => {
+                        let p = (bi * l + t) * d;
+                        vecmath::rope_row_into(xr, bias, &c[p..p + d], &s[p..p + d], y);
+                    }
+                    None => vecmath::add_row_into(xr, bias, y),
+                }
+            }
+        });
+    // SAFETY: the blocks above cover all `len` elements, each block (`l` rows of `d`) written
+    // in full by its task.
+    unsafe { out.set_len(len) };
+    out
 }

@@ -14,6 +14,9 @@ use candle_nn::VarBuilder;
 /// the prompt has at least twice as many positions).
 pub const CAUSAL_CHUNK: usize = 256;
 
+/// Positions a KV cache buffer keeps free past what it was allocated for.
+const KV_HEADROOM: usize = 64;
+
 /// Self-attention of one decoder layer (`model.layers.{i}.self_attn`).
 #[derive(Debug, Clone)]
 pub struct Attention {
@@ -108,7 +111,9 @@ impl KvCache {
         let slot = &mut self.layers[layer];
         let cap = slot.as_ref().map(|s| s.k.dim(2)).transpose()?.unwrap_or(0);
         if need > cap {
-            let new_cap = need.max(cap * 2).max(64);
+            // Room for the tokens decoded after a prompt: a prefill's buffer would otherwise
+            // be reallocated and copied by the first decode step.
+            let new_cap = (need + KV_HEADROOM).max(cap * 2);
             let nk = Tensor::zeros((b, h, new_cap, d), k.dtype(), k.device())?;
             let nv = Tensor::zeros((b, h, new_cap, d), v.dtype(), v.device())?;
             if let (Some(old), true) = (slot.as_ref(), past > 0) {
@@ -393,6 +398,11 @@ impl Attention {
     ) -> Result<(Tensor, Tensor, Tensor)> {
         let (b, l, _) = x.dims3()?;
         let (nh, nkv, hd) = (self.num_heads, self.num_kv_heads, self.head_dim);
+        if mode == ForwardMode::Inference && crate::fused::enabled(x) {
+            if let Some(qkv) = self.project_infer(x, rope)? {
+                return Ok(qkv);
+            }
+        }
         if crate::fused::enabled(x) {
             // One node each: the projection, then rotation and transpose to (b, heads, l, hd)
             // (in inference too: no temporaries for the rotation's halves).
@@ -431,6 +441,36 @@ impl Attention {
             }
         };
         Ok((q, k, v))
+    }
+
+    /// [`Attention::project`] in inference on CPU f32: each product written without its
+    /// bias, which the pass to rotated heads adds (no bias-filled destinations, no zeroed head
+    /// buffers, no copies of the rotary tables). `None` where the products do not apply.
+    fn project_infer(
+        &self,
+        x: &Tensor,
+        rope: &RopeTables,
+    ) -> Result<Option<(Tensor, Tensor, Tensor)>> {
+        use crate::kernels::{heads_infer, linear_infer_unbiased};
+        let (nh, nkv) = (self.num_heads, self.num_kv_heads);
+        let rot = Some((&rope.cos, &rope.sin));
+        let part = |l: &LoraLinear,
+                    heads: usize,
+                    rot: Option<(&Tensor, &Tensor)>|
+         -> Result<Option<Tensor>> {
+            Ok(match linear_infer_unbiased(l, x)? {
+                Some(y) => Some(heads_infer(&y, l.bias.as_ref(), heads, rot)?),
+                None => None,
+            })
+        };
+        let (Some(q), Some(k), Some(v)) = (
+            part(&self.q_proj, nh, rot)?,
+            part(&self.k_proj, nkv, rot)?,
+            part(&self.v_proj, nkv, None)?,
+        ) else {
+            return Ok(None);
+        };
+        Ok(Some((q, k, v)))
     }
 
     /// `residual` plus the attention restricted to `spans`, through the fused op where the
@@ -511,7 +551,8 @@ impl Attention {
             None => (k, v.contiguous()?),
         };
         if let Some(spans) = mask.spans {
-            let o = attention::attention_merged(&q, &k, &v, spans, 1.0 / (hd as f64).sqrt())?;
+            // Causal spans come with inference only: the op writes the merged rows directly.
+            let o = attention::attention_merged_infer(&q, &k, &v, spans, 1.0 / (hd as f64).sqrt())?;
             return lin(&self.o_proj, &o, Some(residual), mode);
         }
         let (mask, chunk) = (mask.mask, mask.chunk);

@@ -414,10 +414,16 @@ impl VisionAttention {
         let nh = self.num_heads;
         let hd = hid / nh;
         if mode == ForwardMode::Inference {
-            // One pass from the product's rows to the rotated heads (no copies of the parts).
-            let qkv = lin(&self.qkv, x, None, mode)?;
-            let [q, k, v] = crate::kernels::qkv_heads(&qkv, nh, cos, sin)?;
-            let o = attention::attention_merged(&q, &k, &v, spans, 1.0 / (hd as f64).sqrt())?;
+            // One pass from the product's rows to the rotated heads, the bias added there (no
+            // copies of the parts, no bias-filled destination for the product).
+            let [q, k, v] = match crate::kernels::linear_infer_unbiased(&self.qkv, x)? {
+                Some(qkv) => {
+                    crate::kernels::qkv_heads_biased(&qkv, self.qkv.bias.as_ref(), nh, cos, sin)?
+                }
+                None => crate::kernels::qkv_heads(&lin(&self.qkv, x, None, mode)?, nh, cos, sin)?,
+            };
+            let scale = 1.0 / (hd as f64).sqrt();
+            let o = attention::attention_merged_infer(&q, &k, &v, spans, scale)?;
             return lin(&self.proj, &o.squeeze(0)?, Some(residual), mode);
         }
         let qkv = lin(&self.qkv, x, None, mode)?.unsqueeze(0)?; // (1, seq, 3 * hid)

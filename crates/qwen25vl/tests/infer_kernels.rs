@@ -5,7 +5,10 @@
 
 use anyhow::Result;
 use candle_core::{Device, Tensor};
-use qwen25vl::kernels::{linear_infer, qkv_heads, swiglu_infer};
+use qwen25vl::attention::{attention_merged, attention_merged_infer, AttnSpans};
+use qwen25vl::kernels::{
+    heads_infer, linear_infer, linear_infer_unbiased, qkv_heads, qkv_heads_biased, swiglu_infer,
+};
 use qwen25vl::lora::{LoraConfig, LoraLinear};
 
 fn max_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
@@ -129,5 +132,168 @@ fn swiglu_infer_matches_the_composed_layers() -> Result<()> {
         let d = max_diff(&got, &want)?;
         assert!(d < 5e-5, "rows {rows} bias {bias}: {d}");
     }
+    Ok(())
+}
+
+/// `linear_infer_unbiased` is the layer's output less its bias (gemm rows and the column-split
+/// path, with an adapter).
+#[test]
+fn linear_infer_unbiased_leaves_the_bias_out() -> Result<()> {
+    let (inp, out) = (33, 2600);
+    for rows in [2usize, 9, 70] {
+        let s = rows as u64;
+        let b = randn(&[out], s + 1)?;
+        let mut lin = LoraLinear::new(randn(&[out, inp], s)?, Some(b.clone()));
+        let cfg = LoraConfig {
+            r: 2,
+            dropout: 0.0,
+            ..Default::default()
+        };
+        lin.attach_adapter(&cfg, s + 2)?;
+        lin.adapter
+            .as_mut()
+            .unwrap()
+            .b
+            .set(&randn(&[out, 2], s + 3)?)?;
+        let x = randn(&[rows, inp], s + 4)?;
+        let want = lin.forward(&x)?.broadcast_sub(&b)?;
+        let got = linear_infer_unbiased(&lin, &x)?.expect("CPU f32 applies");
+        let d = max_diff(&got, &want)?;
+        assert!(d < 2e-5, "rows {rows}: {d}");
+    }
+    Ok(())
+}
+
+/// `qkv_heads_biased` equals `qkv_heads` on the rows with the bias added, bit for bit; a bias
+/// of the wrong length is an error.
+#[test]
+fn qkv_heads_biased_adds_the_bias_first() -> Result<()> {
+    for (seq, heads, d) in [(1usize, 1usize, 2usize), (37, 3, 10), (130, 6, 64)] {
+        let hid = heads * d;
+        let qkv = randn(&[seq, 3 * hid], seq as u64 + 7)?;
+        let bias = randn(&[3 * hid], seq as u64 + 8)?;
+        let cos = randn(&[seq, 1, d], seq as u64 + 9)?;
+        let sin = randn(&[seq, 1, d], seq as u64 + 10)?;
+        let got = qkv_heads_biased(&qkv, Some(&bias), heads, &cos, &sin)?;
+        let want = qkv_heads(&qkv.broadcast_add(&bias)?, heads, &cos, &sin)?;
+        for (g, w) in got.iter().zip(&want) {
+            assert_eq!(g.dims(), w.dims());
+            assert_eq!(max_diff(g, w)?, 0.0, "({seq}, {heads}, {d})");
+        }
+    }
+    let bad = randn(&[5], 1)?;
+    assert!(qkv_heads_biased(
+        &randn(&[4, 12], 1)?,
+        Some(&bad),
+        2,
+        &randn(&[4, 1, 2], 2)?,
+        &randn(&[4, 1, 2], 3)?
+    )
+    .is_err());
+    Ok(())
+}
+
+/// Only the gate has a bias (the up's counts as zeros), over several row blocks.
+#[test]
+fn swiglu_infer_with_one_bias() -> Result<()> {
+    let (inp, out, rows) = (11, 700, 53);
+    let gate = LoraLinear::new(randn(&[out, inp], 1)?, Some(randn(&[out], 2)?));
+    let up = LoraLinear::new(randn(&[out, inp], 3)?, None);
+    let x = (randn(&[rows, inp], 4)? * 2.0)?;
+    let want = (gate.forward(&x)?.silu()? * up.forward(&x)?)?;
+    let got = swiglu_infer(&gate, &up, &x)?.expect("CPU f32 applies");
+    let d = max_diff(&got, &want)?;
+    assert!(d < 5e-5, "{d}");
+    Ok(())
+}
+
+/// The inference attention with merged heads equals the training op's merged output, bit for
+/// bit: causal with GQA over several tiles, after a cached past read in place from a larger
+/// buffer, windows, and rows (a whole tile among them) that see no key.
+#[test]
+fn attention_merged_infer_matches_the_training_op() -> Result<()> {
+    let r4 = |s: &[usize], seed| randn(s, seed);
+    let check = |q: Tensor, k: Tensor, v: Tensor, spans: AttnSpans, what: &str| -> Result<()> {
+        let want = attention_merged(&q, &k, &v, &spans, 0.35)?;
+        let got = attention_merged_infer(&q, &k, &v, &spans, 0.35)?;
+        assert_eq!(got.dims(), want.dims(), "{what}");
+        assert_eq!(max_diff(&got, &want)?, 0.0, "{what}");
+        Ok(())
+    };
+    check(
+        r4(&[2, 8, 131, 12], 1)?,
+        r4(&[2, 2, 131, 12], 2)?,
+        r4(&[2, 2, 131, 12], 3)?,
+        AttnSpans::causal(2, 131, 0),
+        "causal",
+    )?;
+    let (past, l, cap) = (70, 3, 96);
+    let kc = r4(&[1, 2, cap, 8], 4)?.narrow(2, 0, past + l)?;
+    let vc = r4(&[1, 2, cap, 8], 5)?.narrow(2, 0, past + l)?;
+    check(
+        r4(&[1, 4, l, 8], 6)?,
+        kc,
+        vc,
+        AttnSpans::causal(1, l, past),
+        "cached past",
+    )?;
+    check(
+        r4(&[1, 3, 148, 8], 7)?,
+        r4(&[1, 3, 148, 8], 8)?,
+        r4(&[1, 3, 148, 8], 9)?,
+        AttnSpans::windows(&[64, 64, 20]),
+        "windows",
+    )?;
+    // Rows 0..70 see nothing (the first tile entirely), the rest a causal range.
+    let spans: Vec<[u32; 4]> = (0..90u32)
+        .map(|t| {
+            if t < 70 {
+                [0, 0, 0, 0]
+            } else {
+                [0, 0, 60, t + 1]
+            }
+        })
+        .collect();
+    check(
+        r4(&[1, 2, 90, 6], 10)?,
+        r4(&[1, 1, 90, 6], 11)?,
+        r4(&[1, 1, 90, 6], 12)?,
+        AttnSpans::new(1, 90, 90, spans)?,
+        "empty rows",
+    )?;
+    Ok(())
+}
+
+/// `heads_infer` equals the training op's rotation (or split) of the biased rows, bit for bit,
+/// for two items of odd length; mismatched tables or bias are errors.
+#[test]
+fn heads_infer_matches_the_fused_rope_and_split() -> Result<()> {
+    for (b, l, heads, d) in [
+        (1usize, 1usize, 1usize, 2usize),
+        (2, 37, 3, 10),
+        (2, 70, 8, 64),
+    ] {
+        let s = l as u64;
+        let x = randn(&[b, l, heads * d], s)?;
+        let bias = randn(&[heads * d], s + 1)?;
+        let cos = randn(&[b, l, d], s + 2)?;
+        let sin = randn(&[b, l, d], s + 3)?;
+        let xb = x.broadcast_add(&bias)?;
+        let got = heads_infer(&x, Some(&bias), heads, Some((&cos, &sin)))?;
+        let want = qwen25vl::fused::rope_heads(&xb, heads, &cos, &sin)?;
+        assert_eq!(got.dims(), &[b, heads, l, d]);
+        assert_eq!(max_diff(&got, &want)?, 0.0, "rope ({b}, {l}, {heads}, {d})");
+        let got = heads_infer(&x, None, heads, None)?;
+        let want = qwen25vl::fused::split_heads(&x, heads)?;
+        assert_eq!(
+            max_diff(&got, &want)?,
+            0.0,
+            "split ({b}, {l}, {heads}, {d})"
+        );
+    }
+    let x = randn(&[1, 4, 12], 1)?;
+    let t = randn(&[1, 4, 5], 2)?;
+    assert!(heads_infer(&x, None, 2, Some((&t, &t))).is_err());
+    assert!(heads_infer(&x, Some(&randn(&[5], 3)?), 2, None).is_err());
     Ok(())
 }

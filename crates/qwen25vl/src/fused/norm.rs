@@ -12,8 +12,10 @@ struct RmsNormOp {
     eps: f32,
 }
 
+/// `1 / sqrt(mean(row^2) + eps)`, the sum over 16 lanes (one chain of dependent additions
+/// per row was most of the op's time).
 fn rstd(row: &[f32], eps: f32) -> f32 {
-    let ss: f32 = row.iter().map(|v| v * v).sum();
+    let ss = vecmath::sum_squares(row);
     1.0 / (ss / row.len() as f32 + eps).sqrt()
 }
 
