@@ -176,23 +176,20 @@ fn fused_rows(
     scale: f64,
 ) -> Result<Option<Tensor>> {
     check_shapes(q, k, v, spans)?;
-    let fused = q.device().is_cpu()
-        && q.dtype() == DType::F32
-        && k.dtype() == DType::F32
-        && v.dtype() == DType::F32;
-    if !fused {
+    if !fusable(q, k, v) {
         return Ok(None);
     }
-    let op = FusedAttention {
-        spans: spans.clone(),
-        scale: scale as f32,
-        merged: false,
-    };
+    let op = FusedAttention::new(spans, scale, false);
     Ok(Some(q.contiguous()?.apply_op3(
         &row_blocks(k)?,
         &row_blocks(v)?,
         op,
     )?))
+}
+
+/// Whether the fused op takes these tensors: all CPU f32.
+fn fusable(q: &Tensor, k: &Tensor, v: &Tensor) -> bool {
+    q.device().is_cpu() && [q, k, v].iter().all(|t| t.dtype() == DType::F32)
 }
 
 /// [`attention_merged`] for inference: on CPU f32 the fused op writes each tile's rows
@@ -205,16 +202,12 @@ pub fn attention_merged_infer(
     spans: &AttnSpans,
     scale: f64,
 ) -> Result<Tensor> {
-    if !(crate::fused::enabled(q) && k.dtype() == DType::F32 && v.dtype() == DType::F32) {
+    if !(crate::fused::enabled(q) && fusable(q, k, v)) {
         return attention_merged(q, k, v, spans, scale);
     }
     // The shape checks of the training op.
     check_shapes(q, k, v, spans)?;
-    let op = FusedAttention {
-        spans: spans.clone(),
-        scale: scale as f32,
-        merged: true,
-    };
+    let op = FusedAttention::new(spans, scale, true);
     q.contiguous()?
         .apply_op3_no_bwd(&row_blocks(k)?, &row_blocks(v)?, &op)
 }
@@ -297,6 +290,16 @@ struct FusedAttention {
     /// Inference: the output `(B, L, H * D)` with the heads merged, no log-sum-exp column
     /// (so no backward).
     merged: bool,
+}
+
+impl FusedAttention {
+    fn new(spans: &AttnSpans, scale: f64, merged: bool) -> Self {
+        Self {
+            spans: spans.clone(),
+            scale: scale as f32,
+            merged,
+        }
+    }
 }
 
 /// Query rows per tile: the tile's scores (`TILE x keys`) stay in cache.

@@ -551,8 +551,14 @@ impl Attention {
             None => (k, v.contiguous()?),
         };
         if let Some(spans) = mask.spans {
-            // Causal spans come with inference only: the op writes the merged rows directly.
-            let o = attention::attention_merged_infer(&q, &k, &v, spans, 1.0 / (hd as f64).sqrt())?;
+            let scale = 1.0 / (hd as f64).sqrt();
+            // The inference op has no backward: a differentiable forward keeps the training op.
+            let o = match mode {
+                ForwardMode::Inference => {
+                    attention::attention_merged_infer(&q, &k, &v, spans, scale)?
+                }
+                _ => attention::attention_merged(&q, &k, &v, spans, scale)?,
+            };
             return lin(&self.o_proj, &o, Some(residual), mode);
         }
         let (mask, chunk) = (mask.mask, mask.chunk);
