@@ -192,6 +192,28 @@ fn metrics_table_and_bad_input() {
     let table = String::from_utf8_lossy(&out.stdout);
     assert!(table.contains("result") && table.contains("ISR"), "{table}");
 
+    // `--ci SEED`: the ISR's bootstrap interval over episodes, the one lhvln computes for these
+    // records with that seed, around the point value; in the table as one more line.
+    let small = dir.join("small.jsonl");
+    let m = json_of(&run(&["metrics", s(&small), "--json", "--ci", "3"]));
+    let records = lhvln::results::read_results(&small).unwrap();
+    let want = lhvln::interval::isr_interval(&records, lhvln::metrics::IsrMode::Micro, 3);
+    let got: Vec<f64> = m["result"]["ISR_ci"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no ISR_ci in {m}"))
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert_eq!(got, want.to_vec());
+    let isr = metric(&m, "result", "ISR");
+    assert!(got[0] <= isr && isr <= got[1], "{got:?} around {isr}");
+    let out = run(&["metrics", s(&small), "--ci", "3"]);
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        table.contains(&format!("[{:.2}, {:.2}]", 100.0 * want[0], 100.0 * want[1])),
+        "{table}"
+    );
+
     let tmp = tempfile::tempdir().unwrap();
     // A truncated record: the error names the file and the line.
     let bad = tmp.path().join("bad.jsonl");

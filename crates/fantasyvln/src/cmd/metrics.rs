@@ -18,6 +18,11 @@ pub struct Args {
     /// ISR averaging: `micro` as the official code computes it, `macro` as the paper defines it.
     #[arg(long, value_enum, default_value_t = IsrArg::Micro)]
     isr: IsrArg,
+    /// Also give the 95% bootstrap interval of the ISR over episodes (all episodes, resampled
+    /// with this seed; the quickstart's `ISR_ci`): a line after the table, or `ISR_ci` in the
+    /// `result` bucket of the JSON.
+    #[arg(long, value_name = "SEED")]
+    ci: Option<u64>,
 }
 
 /// ISR averaging on the command line.
@@ -86,6 +91,26 @@ fn note_unreachable(records: &[lhvln::EpisodeRecord]) {
 /// Runs `fantasyvln metrics`.
 pub fn run(args: Args) -> anyhow::Result<i32> {
     let records = read_results(&args.results)?;
-    print_buckets(&records, args.json, args.isr.into())?;
+    let isr: IsrMode = args.isr.into();
+    let Some(seed) = args.ci else {
+        print_buckets(&records, args.json, isr)?;
+        return Ok(0);
+    };
+    let ci = lhvln::interval::isr_interval(&records, isr, seed);
+    if args.json {
+        note_unreachable(&records);
+        let mut v =
+            serde_json::to_value(compute_buckets(&records, isr)).context("serialising metrics")?;
+        v["result"]["ISR_ci"] = serde_json::json!(ci);
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        print_buckets(&records, false, isr)?;
+        println!(
+            "ISR 95% interval over the {} episodes (bootstrap, seed {seed}): [{:.2}, {:.2}]",
+            records.len(),
+            100.0 * ci[0],
+            100.0 * ci[1]
+        );
+    }
     Ok(0)
 }
