@@ -69,7 +69,7 @@ fn dividing_config_values_and_zero_scales_are_errors_not_panics() {
         "{e}"
     );
 
-    let vqvae = Path::new(env!("CARGO_MANIFEST_DIR")).join("../var/tests/fixtures/tiny_b");
+    let vqvae = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/var");
     let e = fails_cleanly(&[
         "var",
         "encode",

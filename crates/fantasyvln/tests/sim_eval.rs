@@ -128,7 +128,7 @@ fn baseline_agents_on_a_fresh_embedded_dataset() {
 }
 
 fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../lhvln/tests/fixtures/metrics")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/lhvln_metrics")
 }
 
 /// `metrics --json` against the numbers of LH-VLN's `NavigationMetrics` (written by

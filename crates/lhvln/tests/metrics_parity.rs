@@ -11,7 +11,7 @@ const KEYS: [&str; 9] = [
 ];
 
 fn check(name: &str) {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/metrics");
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/lhvln_metrics");
     let records = read_results(&dir.join(format!("{name}.jsonl"))).unwrap();
     let expected: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join(format!("{name}.expected.json"))).unwrap())

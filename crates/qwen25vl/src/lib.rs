@@ -31,6 +31,8 @@ pub mod peft;
 pub mod preprocess;
 pub mod rope;
 pub mod runtime;
+#[cfg(test)]
+pub(crate) mod test_util;
 pub mod text;
 pub mod tokenizer;
 pub mod trainable;

@@ -254,6 +254,7 @@ pub fn causal_mask(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_util::normal;
     use candle_core::{Device, Var};
 
     /// The fused differentiable softmax equals candle's composition in value and gradient,
@@ -261,11 +262,11 @@ mod tests {
     #[test]
     fn fused_softmax_matches_the_composition_and_its_gradient() -> Result<()> {
         let dev = Device::Cpu;
-        let x = Tensor::randn(0f32, 3.0, (2, 3, 5, 7), &dev)?;
+        let x = normal(3.0, (2, 3, 5, 7), 1);
         let mask = causal_mask(5, 2, DType::F32, &dev)?.reshape((1, 1, 5, 7))?;
         let x = Var::from_tensor(&x.broadcast_add(&mask)?)?;
         // A fixed upstream gradient: d/dx sum(w * softmax(x)).
-        let w = Tensor::randn(0f32, 1.0, (2, 3, 5, 7), &dev)?;
+        let w = normal(1.0, (2, 3, 5, 7), 2);
         let grad_of = |y: Tensor| -> Result<Tensor> {
             let loss = (y * &w)?.sum_all()?;
             Ok(loss

@@ -344,14 +344,15 @@ pub fn cross_entropy_composed(logits: &Tensor, targets: &[u32], weights: &[f32])
 
 #[cfg(test)]
 mod tests {
-    use super::super::test_util::{compare, finite_differences, max_diff, randn};
+    use super::super::test_util::{compare, finite_differences, max_diff};
     use super::*;
+    use crate::test_util::uniform;
     use candle_core::Device;
 
     #[test]
     fn log_softmax_matches_the_composition() {
         // Log-softmax rows wider than one task, with an entry whose exp underflows.
-        let mut x: Vec<f32> = randn(&[5, 4001], 16)
+        let mut x: Vec<f32> = uniform(1.5, &[5, 4001], 16)
             .flatten_all()
             .unwrap()
             .to_vec1()
@@ -374,7 +375,7 @@ mod tests {
         // Cross-entropy rows wider than one task (and more rows than one task holds), zero and
         // non-unit weights, an entry whose exp underflows.
         let (rows, v) = (9, 2500);
-        let mut x: Vec<f32> = randn(&[rows, v], 17)
+        let mut x: Vec<f32> = uniform(1.5, &[rows, v], 17)
             .flatten_all()
             .unwrap()
             .to_vec1()
@@ -432,7 +433,7 @@ mod tests {
             })
             .collect();
         compare(
-            &[randn(&[rows, hid], 18), randn(&[v, hid], 19)],
+            &[uniform(1.5, &[rows, hid], 18), uniform(1.5, &[v, hid], 19)],
             &|t| {
                 linear_cross_entropy(&t[0], &t[1], targets.clone(), weights.clone())?
                     .narrow(1, 0, 1)?
@@ -441,8 +442,8 @@ mod tests {
             &|t| cross_entropy_composed(&t[0].matmul(&t[1].t()?)?, &targets, &weights),
             1e-4,
         );
-        let x = randn(&[rows, hid], 18);
-        let w = randn(&[v, hid], 19);
+        let x = uniform(1.5, &[rows, hid], 18);
+        let w = uniform(1.5, &[v, hid], 19);
         let via_head = linear_cross_entropy(&x, &w, targets.clone(), weights.clone()).unwrap();
         let logits = x.matmul(&w.t().unwrap()).unwrap();
         let via_logits = cross_entropy(&logits, targets.clone(), weights.clone()).unwrap();
@@ -457,7 +458,7 @@ mod tests {
     fn cross_entropy_backwards_match_finite_differences() {
         let n = 4;
         finite_differences(
-            &[randn(&[n, 3], 33), randn(&[6, 3], 34)],
+            &[uniform(1.5, &[n, 3], 33), uniform(1.5, &[6, 3], 34)],
             &|t| {
                 linear_cross_entropy(&t[0], &t[1], vec![5, 0, 2, 2], vec![1.0, 2.0, 0.0, 0.5])?
                     .narrow(1, 0, 1)
@@ -465,7 +466,7 @@ mod tests {
             44,
         );
         finite_differences(
-            &[randn(&[n, 7], 32)],
+            &[uniform(1.5, &[n, 7], 32)],
             &|t| cross_entropy(&t[0], vec![0, 6, 3, 3], vec![1.0, 0.5, 0.0, 2.0])?.narrow(1, 0, 1),
             45,
         );

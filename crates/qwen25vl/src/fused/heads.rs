@@ -196,29 +196,30 @@ pub fn rope_heads_composed(x: &Tensor, heads: usize, cos: &Tensor, sin: &Tensor)
 
 #[cfg(test)]
 mod tests {
-    use super::super::test_util::{compare, finite_differences, randn};
+    use super::super::test_util::{compare, finite_differences};
     use super::*;
+    use crate::test_util::uniform;
 
     #[test]
     fn rope_split_and_merge_match_the_composition() {
         let (b, l, h, d) = (2, 9, 3, 8);
-        let cos = randn(&[b, l, d], 11);
-        let sin = randn(&[b, l, d], 12);
+        let cos = uniform(1.5, &[b, l, d], 11);
+        let sin = uniform(1.5, &[b, l, d], 12);
         compare(
-            &[randn(&[b, l, h * d], 13)],
+            &[uniform(1.5, &[b, l, h * d], 13)],
             &|t| rope_heads(&t[0], h, &cos, &sin),
             &|t| rope_heads_composed(&t[0], h, &cos, &sin),
             1e-5,
         );
         compare(
-            &[randn(&[b, l, h * d], 14)],
+            &[uniform(1.5, &[b, l, h * d], 14)],
             &|t| split_heads(&t[0], h),
             &|t| t[0].reshape((b, l, h, d))?.transpose(1, 2)?.contiguous(),
             1e-6,
         );
         // Merge drops the extra (log-sum-exp) column of each row.
         compare(
-            &[randn(&[b, h, l, d + 1], 15)],
+            &[uniform(1.5, &[b, h, l, d + 1], 15)],
             &|t| merge_heads(&t[0], d),
             &|t| {
                 t[0].narrow(3, 0, d)?
@@ -233,10 +234,10 @@ mod tests {
     #[test]
     fn rope_backward_matches_finite_differences() {
         let n = 4;
-        let cos = randn(&[1, n, 4], 23);
-        let sin = randn(&[1, n, 4], 24);
+        let cos = uniform(1.5, &[1, n, 4], 23);
+        let sin = uniform(1.5, &[1, n, 4], 24);
         finite_differences(
-            &[randn(&[1, n, 2 * 4], 31)],
+            &[uniform(1.5, &[1, n, 2 * 4], 31)],
             &|t| rope_heads(&t[0], 2, &cos, &sin),
             43,
         );

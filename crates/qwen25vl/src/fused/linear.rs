@@ -208,8 +208,9 @@ pub fn lora_linear(
 
 #[cfg(test)]
 mod tests {
-    use super::super::test_util::{compare, finite_differences, randn};
+    use super::super::test_util::{compare, finite_differences};
     use super::*;
+    use crate::test_util::uniform;
 
     fn composed_linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
         let y = x.matmul(&w.t()?)?;
@@ -223,14 +224,14 @@ mod tests {
     fn lora_linear_matches_the_composition() {
         // Odd sizes; B non-zero so that every path carries gradient.
         let (n, inp, out, r) = (37, 13, 11, 5);
-        let w = randn(&[out, inp], 1);
-        let bias = randn(&[out], 2);
+        let w = uniform(1.5, &[out, inp], 1);
+        let bias = uniform(1.5, &[out], 2);
         let s = 2.5;
         compare(
             &[
-                randn(&[n, inp], 3),
-                randn(&[r, inp], 4),
-                randn(&[out, r], 5),
+                uniform(1.5, &[n, inp], 3),
+                uniform(1.5, &[r, inp], 4),
+                uniform(1.5, &[out, r], 5),
             ],
             &|t| lora_linear(&t[0], &w, Some(&bias), &t[1], &t[2], s),
             &|t| {
@@ -240,7 +241,7 @@ mod tests {
             1e-4,
         );
         compare(
-            &[randn(&[n, inp], 6)],
+            &[uniform(1.5, &[n, inp], 6)],
             &|t| frozen_linear(&t[0], &w, None),
             &|t| composed_linear(&t[0], &w, None),
             1e-4,
@@ -248,9 +249,9 @@ mod tests {
         // Leading dimensions are rows.
         compare(
             &[
-                randn(&[3, 4, inp], 7),
-                randn(&[r, inp], 8),
-                randn(&[out, r], 9),
+                uniform(1.5, &[3, 4, inp], 7),
+                uniform(1.5, &[r, inp], 8),
+                uniform(1.5, &[out, r], 9),
             ],
             &|t| lora_linear(&t[0], &w, None, &t[1], &t[2], s),
             &|t| {
@@ -266,12 +267,12 @@ mod tests {
     #[test]
     fn lora_linear_backward_matches_finite_differences() {
         let (n, inp, out, r) = (4, 3, 5, 2);
-        let w = randn(&[out, inp], 21);
+        let w = uniform(1.5, &[out, inp], 21);
         finite_differences(
             &[
-                randn(&[n, inp], 25),
-                randn(&[r, inp], 26),
-                randn(&[out, r], 27),
+                uniform(1.5, &[n, inp], 25),
+                uniform(1.5, &[r, inp], 26),
+                uniform(1.5, &[out, r], 27),
             ],
             &|t| lora_linear(&t[0], &w, None, &t[1], &t[2], 1.5),
             40,

@@ -53,19 +53,12 @@ fn out_tensor(v: Vec<f32>, shape: &[usize], like: &Tensor) -> Result<Tensor> {
     Tensor::from_vec(v, shape, like.device())
 }
 
-/// What the op files' tests share: random inputs, and the fused-vs-composed and
-/// finite-difference checks of an op's values and gradients.
+/// What the op files' tests share: the fused-vs-composed and finite-difference checks of an
+/// op's values and gradients (their random inputs come from [`crate::test_util`]).
 #[cfg(test)]
 mod test_util {
+    use crate::test_util::uniform;
     use candle_core::{Device, Result, Tensor, Var};
-    use rand::{Rng, SeedableRng};
-
-    pub(super) fn randn(shape: &[usize], seed: u64) -> Tensor {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let n: usize = shape.iter().product();
-        let v: Vec<f32> = (0..n).map(|_| rng.random_range(-1.5f32..1.5)).collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-    }
 
     pub(super) fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
         crate::check::max_abs_diff(a, b).unwrap() as f32
@@ -106,7 +99,7 @@ mod test_util {
                 .collect::<Vec<_>>(),
         )
         .unwrap();
-        let w = randn(y.dims(), 99);
+        let w = uniform(1.5, y.dims(), 99);
         let (yf, gf) = run(&vars, &w, fused);
         let (yc, gc) = run(&vars, &w, composed);
         assert_eq!(yf.dims(), yc.dims());
@@ -139,7 +132,7 @@ mod test_util {
             .map(|v| v.as_tensor().clone())
             .collect::<Vec<_>>())
         .unwrap();
-        let wt = randn(y.dims(), seed);
+        let wt = uniform(1.5, y.dims(), seed);
         let (_, grads) = run(&vars, &wt, f);
         let loss_at = |ts: &[Tensor]| -> f64 {
             (f(ts).unwrap() * &wt)

@@ -92,14 +92,15 @@ pub fn rms_norm_composed(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor
 
 #[cfg(test)]
 mod tests {
-    use super::super::test_util::{compare, finite_differences, randn};
+    use super::super::test_util::{compare, finite_differences};
     use super::*;
+    use crate::test_util::uniform;
 
     #[test]
     fn rms_norm_matches_the_composition() {
-        let weight = randn(&[24], 7);
+        let weight = uniform(1.5, &[24], 7);
         compare(
-            &[randn(&[3, 7, 24], 8)],
+            &[uniform(1.5, &[3, 7, 24], 8)],
             &|t| rms_norm(&t[0], &weight, 1e-6),
             &|t| rms_norm_composed(&t[0], &weight, 1e-6),
             1e-4,
@@ -109,9 +110,9 @@ mod tests {
     #[test]
     fn rms_norm_backward_matches_finite_differences() {
         let (n, inp) = (4, 3);
-        let weight = randn(&[inp], 22);
+        let weight = uniform(1.5, &[inp], 22);
         finite_differences(
-            &[randn(&[n, inp], 28)],
+            &[uniform(1.5, &[n, inp], 28)],
             &|t| rms_norm(&t[0], &weight, 1e-5),
             41,
         );

@@ -92,16 +92,17 @@ pub fn swiglu(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::test_util::{compare, finite_differences, randn};
+    use super::super::test_util::{compare, finite_differences};
     use super::*;
+    use crate::test_util::uniform;
 
     #[test]
     fn swiglu_matches_the_composition() {
         // Large enough for several rayon tasks.
         compare(
             &[
-                (randn(&[130, 257], 9) * 4.0).unwrap(),
-                randn(&[130, 257], 10),
+                (uniform(1.5, &[130, 257], 9) * 4.0).unwrap(),
+                uniform(1.5, &[130, 257], 10),
             ],
             &|t| swiglu(&t[0], &t[1]),
             &|t| t[0].silu()? * &t[1],
@@ -113,7 +114,7 @@ mod tests {
     fn swiglu_backward_matches_finite_differences() {
         let (n, inp) = (4, 3);
         finite_differences(
-            &[randn(&[n, inp], 29), randn(&[n, inp], 30)],
+            &[uniform(1.5, &[n, inp], 29), uniform(1.5, &[n, inp], 30)],
             &|t| swiglu(&t[0], &t[1]),
             42,
         );

@@ -415,7 +415,16 @@ mod tests {
     fn paper_alignment_term_falls_and_mean_takes_one_step() -> Result<()> {
         let dev = Device::Cpu;
         let modes = [Mode::NonCot, Mode::TCot, Mode::VCot, Mode::MmCot];
-        let init = Tensor::randn(0f32, 1.0, (4, 8), &dev)?;
+        // Seeded N(0, 1) mode biases (candle's `Tensor::randn` is unseeded).
+        let init = {
+            use rand::SeedableRng;
+            use rand_distr::Distribution;
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+            let v: Vec<f32> = (0..4 * 8)
+                .map(|_| rand_distr::StandardNormal.sample(&mut rng))
+                .collect();
+            Tensor::from_vec(v, (4, 8), &dev)?
+        };
         let toy = || -> Result<Toy> {
             Ok(Toy {
                 mode_bias: Var::from_tensor(&init)?,
