@@ -3,7 +3,6 @@
 //! Prints the counts of (truth, argmax) and the mean probability of each truth's action.
 
 use anyhow::{Context, Result};
-use image::RgbImage;
 use umcot::navmodel::NavModel;
 
 fn main() -> Result<()> {
@@ -18,14 +17,9 @@ fn main() -> Result<()> {
     let mut prob_sum = [0f64; 4];
     let step = (store.len() / limit).max(1);
     for s in store.samples().iter().step_by(step).take(limit) {
-        let frames = store.load_images(s)?;
-        let refs: Vec<&RgbImage> = frames.iter().collect();
-        let (truth, logits) = nav.first_action_logits(s, &refs, umcot::Mode::NonCot)?;
-        let best = (0..4)
-            .max_by(|&a, &b| logits[a].total_cmp(&logits[b]))
-            .unwrap_or(0);
-        confusion[truth][best] += 1;
-        prob_sum[truth] += var::sample::softmax(&logits)[truth] as f64;
+        let f = nav.first_action(&store, s, umcot::Mode::NonCot)?;
+        confusion[f.truth][f.best] += 1;
+        prob_sum[f.truth] += var::sample::softmax(&f.logits)[f.truth] as f64;
     }
     println!("rows: truth, columns: argmax, both in the order stop, left, forward, right");
     for (k, row) in confusion.iter().enumerate() {

@@ -317,13 +317,8 @@ fn first_action_accuracy(nav: &mut NavModel, dir: &Path, n: usize) -> Result<(f6
     let store = umcot::SampleStore::open(dir)?;
     let (mut right, mut seen) = ([0usize; 3], [0usize; 3]);
     for (i, s) in store.samples().iter().take(n).enumerate() {
-        let frames = store.load_images(s)?;
-        let refs: Vec<&RgbImage> = frames.iter().collect();
-        let (truth, logits) = nav.first_action_logits(s, &refs, umcot::Mode::NonCot)?;
-        let best = (0..4)
-            .max_by(|&a, &b| logits[a].total_cmp(&logits[b]))
-            .unwrap();
-        right[i % 3] += usize::from(best == truth);
+        let f = nav.first_action(&store, s, umcot::Mode::NonCot)?;
+        right[i % 3] += usize::from(f.best == f.truth);
         seen[i % 3] += 1;
     }
     let total = right.iter().sum::<usize>() as f64 / seen.iter().sum::<usize>().max(1) as f64;

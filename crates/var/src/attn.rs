@@ -38,33 +38,8 @@ impl AttnOp {
         let (q, k, v) = (&qkv[..c * hw], &qkv[c * hw..2 * c * hw], &qkv[2 * c * hw..]);
         // The composed op's `* C^-0.5`, an f32 multiply.
         let scale = (c as f64).powf(-0.5) as f32;
-        let mut s = vec![0f32; hw * hw];
-        // SAFETY (both products): every operand view lies inside its slice, `s` and `out` are
-        // exclusively borrowed and alias nothing.
-        // s[i, j] = Σ_c q[c, i] k[c, j]: lhs qᵀ (row stride 1, column stride HW), rhs k.
-        unsafe {
-            gemm::gemm(
-                hw,
-                hw,
-                c,
-                s.as_mut_ptr(),
-                1,
-                hw as isize,
-                false,
-                q.as_ptr(),
-                hw as isize,
-                1,
-                k.as_ptr(),
-                1,
-                hw as isize,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            )
-        };
+        // s[i, j] = Σ_c q[c, i] k[c, j]: qᵀ k, both `[C, HW]` row-major.
+        let mut s = vecmath::mul_at_b(q, k, (hw, hw, c), 1.0, false);
         for row in s.chunks_exact_mut(hw) {
             for x in row.iter_mut() {
                 *x *= scale;
@@ -75,30 +50,19 @@ impl AttnOp {
                 *x /= sum;
             }
         }
-        // out[c, i] = Σ_j v[c, j] s[i, j]: lhs v, rhs sᵀ (row stride 1, column stride HW).
-        unsafe {
-            gemm::gemm(
-                c,
-                hw,
-                hw,
-                out.as_mut_ptr(),
-                1,
-                hw as isize,
-                false,
-                v.as_ptr(),
-                1,
-                hw as isize,
-                s.as_ptr(),
-                hw as isize,
-                1,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            )
-        };
+        // out[c, i] = Σ_j v[c, j] s[i, j]: lhs v (row stride HW), rhs sᵀ (column stride HW).
+        vecmath::matmul(
+            (c, hw, hw),
+            out,
+            hw,
+            false,
+            v,
+            (hw, 1),
+            &s,
+            (1, hw),
+            1.0,
+            false,
+        );
     }
 }
 

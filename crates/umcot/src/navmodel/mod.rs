@@ -51,6 +51,18 @@ pub const TOKENIZER_FILE: &str = "tokenizer.json";
 /// The `tiny` base architecture (`config.json` layout) of a checkpoint directory.
 pub const BASE_CONFIG_FILE: &str = "base_config.json";
 
+/// The first action of a sample's answer beside the network's pick ([`NavModel::first_action`]),
+/// as indices in [`NavModel::action_ids`] order (0 stop, 1 left, 2 forward, 3 right).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FirstAction {
+    /// The answer's own first action.
+    pub truth: usize,
+    /// The action of the largest logit (the last of equal ones, as [`Iterator::max_by`]).
+    pub best: usize,
+    /// The four action logits, teacher-forced on the prompt.
+    pub logits: [f32; 4],
+}
+
 /// The policy network and everything needed to feed it.
 pub struct NavModel {
     /// What it was built from.
@@ -250,6 +262,27 @@ impl NavModel {
             .logits_at(&enc.input_ids, &grids, &embeds, &[t])?
             .to_vec2::<f32>()?;
         Ok((truth, actions.map(|a| logits[0][a as usize])))
+    }
+
+    /// [`NavModel::first_action_logits`] of a sample of `store` (its images read from there),
+    /// with the action the logits rank first.
+    pub fn first_action(
+        &mut self,
+        store: &crate::store::SampleStore,
+        sample: &crate::store::Sample,
+        mode: crate::Mode,
+    ) -> Result<FirstAction> {
+        let frames = store.load_images(sample)?;
+        let refs: Vec<&RgbImage> = frames.iter().collect();
+        let (truth, logits) = self.first_action_logits(sample, &refs, mode)?;
+        let best = (0..4)
+            .max_by(|&a, &b| logits[a].total_cmp(&logits[b]))
+            .unwrap_or(0);
+        Ok(FirstAction {
+            truth,
+            best,
+            logits,
+        })
     }
 
     /// The logits `[rows.len(), vocab]` of one encoded sequence at positions `rows`, without

@@ -103,12 +103,7 @@ pub fn pretrain(
         Some(c) => (c.nav, c.state, Some(c.optimizer)),
         None => (
             NavModel::new(&cfg.model, &device)?,
-            RunState {
-                step: 0,
-                cursor: 0,
-                initial_loss: None,
-                last_loss: None,
-            },
+            RunState::default(),
             None,
         ),
     };

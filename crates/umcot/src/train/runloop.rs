@@ -17,8 +17,9 @@ use super::guard::NonFiniteGuard;
 use super::optim::AdamW;
 use crate::navmodel::NavModel;
 
-/// The state that makes a run resumable (`state.json` of a checkpoint).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+/// The state that makes a run resumable (`state.json` of a checkpoint); the default is a run
+/// that has not begun (step 0, nothing consumed, no loss yet).
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 pub struct RunState {
     /// Iterations done.
     pub step: usize,

@@ -147,12 +147,7 @@ pub fn train_with(cfg: &TrainConfig, run: RunOptions, dist: &DistEnv) -> Result<
             }
             (
                 NavModel::new(&cfg.model, &device)?,
-                RunState {
-                    step: 0,
-                    cursor: 0,
-                    initial_loss: None,
-                    last_loss: None,
-                },
+                RunState::default(),
                 None,
             )
         }

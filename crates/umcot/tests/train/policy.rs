@@ -121,15 +121,10 @@ fn the_policy_decides_as_the_training_forward_predicts() -> Result<()> {
     let mut first_logits: Option<[f32; 4]> = None;
     let mut all_logits: Vec<[f32; 4]> = Vec::new();
     for s in store.samples() {
-        let frames = store.load_images(s)?;
-        let refs: Vec<&RgbImage> = frames.iter().collect();
-        let (_, logits) = nav.first_action_logits(s, &refs, umcot::Mode::NonCot)?;
-        all_logits.push(logits);
-        first_logits.get_or_insert(logits);
-        let best = (0..4)
-            .max_by(|&a, &b| logits[a].total_cmp(&logits[b]))
-            .unwrap();
-        expected.push(Action::from_id(best).expect("an action"));
+        let f = nav.first_action(&store, s, umcot::Mode::NonCot)?;
+        all_logits.push(f.logits);
+        first_logits.get_or_insert(f.logits);
+        expected.push(Action::from_id(f.best).expect("an action"));
     }
     let mut agent = umcot::policy::PolicyAgent::new(nav, Default::default());
     let mut distinct = std::collections::BTreeSet::new();

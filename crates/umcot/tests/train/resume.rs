@@ -4,7 +4,6 @@
 use std::path::Path;
 
 use anyhow::Result;
-use image::RgbImage;
 use umcot::train::{train, Alignment, RunOptions};
 
 use crate::support::{assert_same_losses, config, interrupt_and_resume, losses, synthetic_store};
@@ -70,13 +69,8 @@ fn first_actions(dir: &Path, store: &Path) -> Result<Vec<(usize, usize)>> {
         .samples()
         .iter()
         .map(|s| {
-            let frames = store.load_images(s)?;
-            let refs: Vec<&RgbImage> = frames.iter().collect();
-            let (truth, logits) = nav.first_action_logits(s, &refs, umcot::Mode::NonCot)?;
-            let best = (0..4)
-                .max_by(|&a, &b| logits[a].total_cmp(&logits[b]))
-                .unwrap();
-            Ok((truth, best))
+            let f = nav.first_action(&store, s, umcot::Mode::NonCot)?;
+            Ok((f.truth, f.best))
         })
         .collect()
 }

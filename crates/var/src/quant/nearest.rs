@@ -47,33 +47,8 @@ impl CustomOp2 for NearestOp {
         let block = |w: &[usize]| -> Vec<u32> {
             let (r0, r1) = (w[0], w[1]);
             let rows = r1 - r0;
-            let mut ze = vec![0f32; rows * vocab];
-            // SAFETY: dst `rows x V` (row stride V), lhs rows `r0..r1` of `z` (row stride C)
-            // and rhs `eᵀ` (`C x V`, column stride C) lie inside their slices; `ze` is
-            // exclusively borrowed.
-            unsafe {
-                gemm::gemm(
-                    rows,
-                    vocab,
-                    c,
-                    ze.as_mut_ptr(),
-                    1,
-                    vocab as isize,
-                    false,
-                    z[r0 * c..].as_ptr(),
-                    1,
-                    c as isize,
-                    emb.as_ptr(),
-                    c as isize,
-                    1,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
-                )
-            };
+            // ze[i, j] = z[r0 + i]·e[j]: rows `r0..r1` of `z` times `eᵀ`, `rows x V`.
+            let ze = vecmath::mul_a_bt(&z[r0 * c..r1 * c], emb, (rows, vocab, c), 1.0, false);
             argmin_rows(&self.zz[r0..r1], &self.ee, &ze)
         };
         let idx: Vec<u32> = if crate::threads::available() > 1 && bounds.len() > 2 {
