@@ -31,7 +31,8 @@ use umcot::vcot::VAR_PATCH_NUMS;
 use umcot::Mode;
 
 use super::quickstart::{
-    base_adapter, policy_options, quickstart_config, vqvae_encoder, Policy, BASE_HELP, VQVAE_HELP,
+    base_adapter, ensure_base, policy_options, quickstart_config, vqvae_encoder, Policy, BASE_HELP,
+    VQVAE_HELP,
 };
 use plan::{alignment_name, iterations, mode_names, passes, plan, Variant, TABLE_IDS};
 use runs::{ensure_eval, ensure_trained, ensure_var_samples, eval_stem, EvalAt};
@@ -109,7 +110,7 @@ pub struct Args {
     /// Added to the trained policies' `stop` logit when they decode (0: plain arg-max).
     #[arg(long, default_value_t = super::quickstart::STOP_BIAS, allow_hyphen_values = true)]
     stop_bias: f32,
-    #[arg(long, default_value = "none", help = BASE_HELP)]
+    #[arg(long, default_value = "builtin", help = BASE_HELP)]
     base: String,
     /// Iterations between checkpoints of a run (where an interrupted run resumes from).
     #[arg(long, default_value_t = 100, value_parser = super::flags::period)]
@@ -182,6 +183,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     }
 
     let _lock = durable::OutputLock::dir(&args.out, "ablation")?;
+    ensure_base(&args.base, &args.out)?;
     let data = args.out.join("data");
     data_plan.ensure(&data, &args.out.join("samples"), true, &say)?;
     for v in &variants {

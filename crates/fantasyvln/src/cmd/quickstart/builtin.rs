@@ -61,20 +61,20 @@ pub const BUILTIN_BASE: [(&str, &[u8]); 5] = [
 ];
 
 /// The help text of the `--base` flags.
-pub const BASE_HELP: &str = "The base the policy is fine-tuned from: `none` (the random-init \
-    tiny model), `builtin` (the perception base built into this binary, assets/perception_base/, \
-    written to OUT/perception_base; navigation steps in 1000 other houses: 14.9 against \
-    12.6 for `none` on the validation dataset, one run each, intervals overlapping, \
-    docs/EXPERIMENTS.md) or a `fantasyvln pretrain` output (`P/base`)";
+pub const BASE_HELP: &str = "The base the policy is fine-tuned from: `builtin` (the default: the \
+    perception base built into this binary, assets/perception_base/, written to \
+    OUT/perception_base; navigation steps in 1000 other houses; chosen on the validation \
+    dataset, 14.9 against 12.6 for `none`, docs/EXPERIMENTS.md), `none` (the random-init tiny \
+    model) or a `fantasyvln pretrain` output (`P/base`)";
 
-/// The `--base` value: `builtin` (the shipped perception base, written into
-/// `out/perception_base` where the run's checkpoints find it), `none` (the random-init tiny
-/// model) or a `fantasyvln pretrain` output directory (its `base/`, or one of its checkpoints'
-/// `model/`).
+/// The folder of the `--base` value, checked but nothing written: `builtin` (the shipped
+/// perception base, to be written into `out/perception_base` by [`ensure_base`], where the
+/// run's checkpoints find it), `none` (the random-init tiny model) or a `fantasyvln pretrain`
+/// output directory (its `base/`, or one of its checkpoints' `model/`).
 pub fn base_adapter(value: &str, out: &Path) -> anyhow::Result<Option<PathBuf>> {
     match value {
         "none" => return Ok(None),
-        "builtin" => return write_builtin_base(&out.join("perception_base")).map(Some),
+        "builtin" => return Ok(Some(builtin_base_dir(out))),
         _ => {}
     }
     let dir = PathBuf::from(value);
@@ -85,6 +85,20 @@ pub fn base_adapter(value: &str, out: &Path) -> anyhow::Result<Option<PathBuf>> 
         );
     }
     Ok(Some(dir))
+}
+
+/// Where `--base builtin` puts the shipped base under the output folder `out`.
+fn builtin_base_dir(out: &Path) -> PathBuf {
+    out.join("perception_base")
+}
+
+/// Writes the built-in base where [`base_adapter`] put it when `value` is `builtin` (nothing
+/// otherwise): called once every setting is checked, so a bad flag writes nothing.
+pub fn ensure_base(value: &str, out: &Path) -> anyhow::Result<()> {
+    if value == "builtin" {
+        write_builtin_base(&builtin_base_dir(out))?;
+    }
+    Ok(())
 }
 
 /// Writes the built-in perception base into `dir` (each file atomically, and only where it
@@ -114,6 +128,12 @@ mod tests {
         let tmp = tempfile::tempdir()?;
         let dir = base_adapter("builtin", tmp.path())?.expect("a base");
         assert_eq!(dir, tmp.path().join("perception_base"));
+        assert!(
+            !dir.exists(),
+            "resolving --base builtin wrote {}",
+            dir.display()
+        );
+        ensure_base("builtin", tmp.path())?;
         let asset = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/perception_base");
         for (name, bytes) in BUILTIN_BASE {
             assert_eq!(
@@ -124,7 +144,7 @@ mod tests {
             assert_eq!(std::fs::read(dir.join(name))?, bytes, "{name}");
         }
         std::fs::write(dir.join("nav_model.json"), b"{")?;
-        base_adapter("builtin", tmp.path())?;
+        ensure_base("builtin", tmp.path())?;
         let spec = BUILTIN_BASE
             .iter()
             .find(|(name, _)| *name == "nav_model.json");

@@ -1,7 +1,8 @@
 //! `fantasyvln quickstart`: the whole pipeline on the embedded simulator in one command —
 //! generate an arena dataset (160 one-room houses x 4 tasks), prepare UM-CoT samples of 112 of
-//! its training trajectories (template annotator, the shipped domain VAR tokenizer), train the
-//! `tiny` preset with cross-mode alignment (the CoT branches on every 4th iteration), and
+//! its training trajectories (template annotator, the shipped domain VAR tokenizer), fine-tune
+//! the `tiny` preset from the shipped perception base with cross-mode alignment (the CoT
+//! branches on every 4th iteration), and
 //! evaluate `random`, `forward`, `oracle` and the trained policy on the 128 test episodes, each
 //! ISR with its 95% bootstrap interval over episodes.
 //!
@@ -26,7 +27,7 @@ mod evaluate;
 
 // Only what other commands use is re-exported (this is a binary crate: an unused re-export
 // is a warning); the rest stays at its module's path.
-pub use builtin::{base_adapter, vqvae_encoder, BASE_HELP, VQVAE_HELP};
+pub use builtin::{base_adapter, ensure_base, vqvae_encoder, BASE_HELP, VQVAE_HELP};
 pub use config::{alignment, policy_options, quickstart_config, STOP_BIAS};
 pub use data::{ensure_samples, DataArgs, DataPlan};
 pub use evaluate::{cot_updates, eval_agent, metric_table, Policy};
@@ -63,7 +64,7 @@ pub struct Args {
     /// paper's decoding).
     #[arg(long, default_value_t = STOP_BIAS, allow_hyphen_values = true)]
     stop_bias: f32,
-    #[arg(long, default_value = "none", help = BASE_HELP)]
+    #[arg(long, default_value = "builtin", help = BASE_HELP)]
     base: String,
 }
 
@@ -91,6 +92,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     );
     cfg.train.cot_every = args.cot_every;
     cfg.validate()?;
+    ensure_base(&args.base, &args.out)?;
     plan.ensure(&data, &samples, !args.json, &say)?;
 
     // 3. Training.
