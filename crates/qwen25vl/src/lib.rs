@@ -24,6 +24,7 @@ pub mod device;
 pub mod fused;
 pub mod generate;
 pub mod kernels;
+pub mod kv_cache;
 pub mod lora;
 pub mod model;
 pub mod ops;
