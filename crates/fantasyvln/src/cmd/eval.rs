@@ -330,7 +330,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     writer.commit()?;
 
     let all = lhvln::results::read_results(&args.out)?;
-    print_buckets(&all, args.json, args.isr.into())?;
+    print_buckets(&all, args.json, args.isr.into(), None)?;
     let line = format!(
         "APS {:.1} ({} actions in {:.3} s of agent time, {} episodes this run); wall {:.1} s; results in {}",
         summary.aps(),

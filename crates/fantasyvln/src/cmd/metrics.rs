@@ -43,21 +43,34 @@ impl From<IsrArg> for IsrMode {
     }
 }
 
-/// Prints the buckets of `records` as a table or as JSON.
+/// Prints the buckets of `records` as a table or as JSON; with `ci_seed`, also the ISR's 95%
+/// bootstrap interval over all episodes (a line after the table, `ISR_ci` in the JSON's
+/// `result` bucket).
 pub fn print_buckets(
     records: &[lhvln::EpisodeRecord],
     json: bool,
     isr: IsrMode,
+    ci_seed: Option<u64>,
 ) -> anyhow::Result<()> {
     note_unreachable(records);
     let buckets = compute_buckets(records, isr);
+    let ci = ci_seed.map(|seed| (seed, lhvln::interval::isr_interval(records, isr, seed)));
     if json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&buckets).context("serialising metrics")?
-        );
+        let mut v = serde_json::to_value(&buckets).context("serialising metrics")?;
+        if let Some((_, ci)) = ci {
+            v["result"]["ISR_ci"] = serde_json::json!(ci);
+        }
+        println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         print!("{}", format_table(&buckets));
+        if let Some((seed, ci)) = ci {
+            println!(
+                "ISR 95% interval over the {} episodes (bootstrap, seed {seed}): [{:.2}, {:.2}]",
+                records.len(),
+                100.0 * ci[0],
+                100.0 * ci[1]
+            );
+        }
     }
     Ok(())
 }
@@ -91,26 +104,6 @@ fn note_unreachable(records: &[lhvln::EpisodeRecord]) {
 /// Runs `fantasyvln metrics`.
 pub fn run(args: Args) -> anyhow::Result<i32> {
     let records = read_results(&args.results)?;
-    let isr: IsrMode = args.isr.into();
-    let Some(seed) = args.ci else {
-        print_buckets(&records, args.json, isr)?;
-        return Ok(0);
-    };
-    let ci = lhvln::interval::isr_interval(&records, isr, seed);
-    if args.json {
-        note_unreachable(&records);
-        let mut v =
-            serde_json::to_value(compute_buckets(&records, isr)).context("serialising metrics")?;
-        v["result"]["ISR_ci"] = serde_json::json!(ci);
-        println!("{}", serde_json::to_string_pretty(&v)?);
-    } else {
-        print_buckets(&records, false, isr)?;
-        println!(
-            "ISR 95% interval over the {} episodes (bootstrap, seed {seed}): [{:.2}, {:.2}]",
-            records.len(),
-            100.0 * ci[0],
-            100.0 * ci[1]
-        );
-    }
+    print_buckets(&records, args.json, args.isr.into(), args.ci)?;
     Ok(0)
 }
