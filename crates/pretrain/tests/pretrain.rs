@@ -6,6 +6,7 @@ use candle_core::Device;
 use pretrain::{pretrain, Config, HouseViews};
 use umcot::navmodel::{ModelSpec, NavModel};
 use umcot::pretrain::{score_heldout, PretrainConfig, VIEWS_LINE};
+use umcot::prompt::{build_user_prompt, Mode, PromptInput, WINDOW_SIZE};
 use umcot::train::RunOptions;
 
 /// A run small enough for a test: 56-pixel views, a few houses.
@@ -138,6 +139,15 @@ fn the_pretrained_base_merges_into_a_fresh_policy() -> Result<()> {
     let b = next_token_logits(&mut policy, &frames)?;
     let diff = max_abs_diff(&a, &b);
     assert!(diff < 1e-4, "merged base differs by {diff}");
+    // On the navigation prompt too, over the whole vocabulary: the policy reads the gating pair
+    // and `<|NAV|>` and scores the action tokens with the base's own rows for them.
+    let a = navigation_logits(&mut pretrained, &frames)?;
+    let b = navigation_logits(&mut policy, &frames)?;
+    let diff = max_abs_diff(&a, &b);
+    assert!(
+        diff < 1e-4,
+        "the base's FantasyVLN-token rows were not kept: {diff}"
+    );
     // And the merged base is not the random one.
     let random_spec = ModelSpec {
         base_adapter: None,
@@ -160,6 +170,29 @@ fn next_token_logits(nav: &mut NavModel, frames: &[&image::RgbImage]) -> Result<
         .narrow(1, 0, umcot::navmodel::TINY_VOCAB)?
         .flatten_all()?
         .to_vec1()?)
+}
+
+/// Every logit (the FantasyVLN tokens included) at every position that predicts an answer
+/// token of a non-CoT navigation sample about `frames` (no history).
+fn navigation_logits(nav: &mut NavModel, frames: &[&image::RgbImage]) -> Result<Vec<f32>> {
+    let input = PromptInput {
+        instruction: "Find the bed in the living room",
+        history_count: 0,
+        stop_count: 0,
+        window_size: WINDOW_SIZE,
+    };
+    let prompt = build_user_prompt(Mode::NonCot, &input);
+    let (embeds, grids) = nav.embed_frames(frames)?;
+    let enc = nav.encode(
+        &prompt,
+        &grids,
+        Some("<think></think><var></var><answer><|left|>"),
+    )?;
+    let rows: Vec<usize> = (0..enc.input_ids.len() - 1)
+        .filter(|&t| enc.answer_mask[t + 1])
+        .collect();
+    let logits = nav.logits_at(&enc.input_ids, &grids, &embeds, &rows)?;
+    Ok(logits.flatten_all()?.to_vec1()?)
 }
 
 fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {

@@ -5,10 +5,11 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 use qwen25vl::peft::read_adapter;
 use qwen25vl::preprocess::ImageProcessor;
 use qwen25vl::tokenizer::QwenTokenizer;
+use qwen25vl::vocab::ExtendedVocab;
 use qwen25vl::{Config, Qwen25VL};
 
 use super::tiny::tiny_config_value;
@@ -156,8 +157,8 @@ pub(super) fn base_spec(dir: &Path, spec: &ModelSpec) -> Result<ModelSpec> {
 
 /// Folds the domain base in `dir` into `model`: its LoRA factors are merged into the weights
 /// and its trained `lm_head` rows (PEFT trainable tokens covering the base vocabulary, see
-/// [`crate::pretrain`]) replace the base rows. Its rows for the FantasyVLN tokens are not used:
-/// the vocabulary is extended afresh.
+/// [`crate::pretrain`]) replace the base rows. Its rows for the FantasyVLN tokens are installed
+/// after the vocabulary is extended ([`base_token_rows`]).
 pub(super) fn merge_base_adapter(model: &mut Qwen25VL, dir: &Path) -> Result<()> {
     let what = || format!("model.base_adapter {}", dir.display());
     let adapter = read_adapter(dir, model.device()).with_context(what)?;
@@ -180,4 +181,33 @@ pub(super) fn merge_base_adapter(model: &mut Qwen25VL, dir: &Path) -> Result<()>
         }
     }
     Ok(())
+}
+
+/// The domain base's rows for the tokens `vocab` adds (the gating pairs, `<|NAV|>`, the action
+/// and VAR tokens), in the order `embed_tokens`, then `lm_head` when untied; `None` when the base
+/// holds no rows for that whole range (a base of another vocabulary). A policy built on the base
+/// then starts from the base's own function: a base pretrained inside the navigation prompt
+/// (`pretrain --locate-form act`) reads its gating pair and `<|NAV|>` and writes its action
+/// tokens with the rows it learnt them with, not with rows at the mean of the old ones.
+pub(super) fn base_token_rows(dir: &Path, vocab: &ExtendedVocab) -> Result<Option<Vec<Tensor>>> {
+    let what = || format!("model.base_adapter {}", dir.display());
+    let matrices = [
+        Some(("embed_tokens", &vocab.embed_tokens)),
+        vocab.lm_head.as_ref().map(|r| ("lm_head", r)),
+    ];
+    let adapter = read_adapter(dir, vocab.embed_tokens.base.device()).with_context(what)?;
+    let mut out = Vec::with_capacity(2);
+    for (module, rows) in matrices.into_iter().flatten() {
+        let full = rows.weight()?;
+        let Some(saved) = adapter.token_rows(module, &full).with_context(what)? else {
+            return Ok(None);
+        };
+        let (n_new, n_base) = (rows.rows(), rows.n_base());
+        if saved.rows() != n_new || saved.n_base() > n_base {
+            return Ok(None);
+        }
+        let w = saved.weight()?.to_dtype(candle_core::DType::F32)?;
+        out.push(w.narrow(0, n_base, n_new - n_base)?.contiguous()?);
+    }
+    Ok(Some(out))
 }

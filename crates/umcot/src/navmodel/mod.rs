@@ -108,9 +108,11 @@ fn add_row_noise(vocab: &ExtendedVocab, std: f64, seed: u64) -> Result<()> {
 
 impl NavModel {
     /// A fresh policy: the base model, the vocabulary extended (new rows at the mean of the old
-    /// ones) and fresh LoRA adapters on the language model.
+    /// ones, plus `spec.new_rows_noise`) and fresh LoRA adapters on the language model.
     ///
-    /// A domain base (`spec.base_adapter`) that holds its tokenizer lends it to the new model.
+    /// A domain base (`spec.base_adapter`) that holds its tokenizer lends it to the new model,
+    /// and its rows for the new tokens, when it has them, replace the mean (no noise): with the
+    /// adapters' zero delta the fresh policy computes what the base computes.
     pub fn new(spec: &ModelSpec, device: &Device) -> Result<NavModel> {
         Self::build(
             spec.clone(),
@@ -118,7 +120,19 @@ impl NavModel {
             spec.base_adapter.as_deref(),
             |model, ext| {
                 let vocab = ExtendedVocab::extend(model, ext)?;
-                if spec.new_rows_noise > 0.0 {
+                let from_base = match spec.base_adapter.as_deref() {
+                    Some(dir) => base::base_token_rows(dir, &vocab)?,
+                    None => None,
+                };
+                if let Some(rows) = from_base {
+                    let targets = [Some(&vocab.embed_tokens), vocab.lm_head.as_ref()];
+                    for (target, value) in targets.into_iter().flatten().zip(&rows) {
+                        if let Some(extra) = &target.extra {
+                            extra.set(value)?;
+                        }
+                    }
+                    vocab.install(model)?;
+                } else if spec.new_rows_noise > 0.0 {
                     add_row_noise(&vocab, spec.new_rows_noise, spec.seed)?;
                     vocab.install(model)?;
                 }

@@ -109,8 +109,9 @@ pub fn pretrain(
     };
     // A random-init `lm_head` bounds the logits (rows of norm ~0.16 against a normed hidden
     // state: |logit| < 1.3), so the answer words could never become likely: all its rows but the
-    // first are trained, saved as PEFT trainable tokens. The new FantasyVLN input rows are not
-    // part of the base (fine-tuning extends the vocabulary afresh) and stay frozen.
+    // first are trained, saved as PEFT trainable tokens. The new FantasyVLN input rows stay
+    // frozen at their init; they are saved too, and a policy built on the base reads them as
+    // the base did (`navmodel::base::base_token_rows`).
     ensure!(
         state.step <= cfg.steps,
         "{}: the newest checkpoint is at step {}, beyond steps = {}: nothing left to train",
