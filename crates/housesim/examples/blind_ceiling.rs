@@ -2,13 +2,15 @@
 //! names? The instruction-blind oracle: at each subtask it picks one of the house's reachable
 //! pieces at random (seeded per episode and draw), walks there as the greedy geodesic expert
 //! would and stops; it knows nothing of the target, as a policy that never matches the named
-//! object to what it sees. Its ISR is the ceiling of every such policy, to hold against issue
-//! #14's bar (twice random's ISR):
+//! object to what it sees. Its ISR is the ceiling of every such policy that walks to one piece
+//! per subtask (only stopping within reach of two pieces at once could beat it), to hold
+//! against issue #14's bar (twice random's ISR):
 //! `cargo run --release -p housesim --example blind_ceiling -- DATA SPLIT DRAWS OUT.jsonl`
 //! runs every episode of `SPLIT` (`train`, `val`, `test` or `all`) `DRAWS` times (episode ids
 //! suffixed `#k`) and writes the records; `fantasyvln metrics OUT.jsonl --ci 0` scores them.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use anyhow::Context;
 use housesim::expert::{next_action, Finish};
@@ -20,7 +22,6 @@ use lhvln::results::ResultsWriter;
 use lhvln::{Action, Agent, Episode, EvalOptions, Observation, Privileged};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::sync::Arc;
 
 /// The blind oracle over one house: the expert towards a piece of its own choosing.
 struct BlindOracle {
