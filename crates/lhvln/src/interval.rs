@@ -74,9 +74,12 @@ pub fn bootstrap_isr(
 }
 
 /// Per-episode `(successful subtasks, subtasks)` of the records' `result` bucket (every
-/// long-horizon episode).
+/// long-horizon episode), in episode-id order: a parallel evaluation writes its records in
+/// completion order, and the bootstrap, which draws episodes by index, must not depend on it.
 pub fn subtask_counts(records: &[EpisodeRecord]) -> Vec<(usize, usize)> {
-    accumulate(records)
+    let mut by_id: Vec<&EpisodeRecord> = records.iter().collect();
+    by_id.sort_by(|a, b| a.episode.cmp(&b.episode));
+    accumulate(by_id)
         .get("result")
         .map(|m| {
             m.subtask_outcomes()
@@ -141,6 +144,42 @@ mod tests {
         let [lo, hi] = bootstrap_isr(&eps, IsrMode::Micro, 0.95, 4000, 3);
         assert!((lo - (p - half)).abs() < 0.01, "{lo} vs {}", p - half);
         assert!((hi - (p + half)).abs() < 0.01, "{hi} vs {}", p + half);
+    }
+
+    /// The interval is a function of the episodes, not of the order a parallel evaluation
+    /// wrote them in.
+    #[test]
+    fn the_interval_does_not_depend_on_the_record_order() {
+        use crate::{EpisodeKind, Robot};
+        let record = |i: usize| EpisodeRecord {
+            episode: format!("ep-{i:03}"),
+            kind: EpisodeKind::Lh,
+            robot: Robot::Spot,
+            successes: vec![i % 3 == 0, i % 5 == 0],
+            oracle_successes: vec![true; 2],
+            navigation_steps: vec![20; 2],
+            navigation_errors: vec![0.5; 2],
+            gt_step: vec![10; 2],
+            gt_path: vec![4.0; 2],
+            extra: Default::default(),
+        };
+        let in_order: Vec<EpisodeRecord> = (0..40).map(record).collect();
+        let mut shuffled = in_order.clone();
+        shuffled.reverse();
+        shuffled.swap(3, 17);
+        assert_ne!(shuffled, in_order);
+        assert_eq!(subtask_counts(&shuffled), subtask_counts(&in_order));
+        let want = isr_interval(&in_order, IsrMode::Micro, 4);
+        assert_eq!(isr_interval(&shuffled, IsrMode::Micro, 4), want);
+        // Drawn by index, the unsorted counts would give another interval.
+        let raw: Vec<(usize, usize)> = shuffled
+            .iter()
+            .map(|r| (r.successes.iter().filter(|&&s| s).count(), 2))
+            .collect();
+        assert_ne!(
+            bootstrap_isr(&raw, IsrMode::Micro, 0.95, DEFAULT_RESAMPLES, 4),
+            want
+        );
     }
 
     #[test]

@@ -64,7 +64,8 @@ pub const BUILTIN_BASE: [(&str, &[u8]); 5] = [
 pub const BASE_HELP: &str = "The base the policy is fine-tuned from: `builtin` (the default: the \
     perception base built into this binary, assets/perception_base/, written to \
     OUT/perception_base; navigation steps in 1000 other houses; chosen on the validation \
-    dataset, 14.9 against 12.6 for `none`, docs/EXPERIMENTS.md), `none` (the random-init tiny \
+    dataset, where the policy fine-tuned from it scores ISR 14.9 / 15.2 at its last two \
+    checkpoints against 12.6 from `none`, docs/EXPERIMENTS.md), `none` (the random-init tiny \
     model) or a `fantasyvln pretrain` output (`P/base`)";
 
 /// The folder of the `--base` value, checked but nothing written: `builtin` (the shipped
