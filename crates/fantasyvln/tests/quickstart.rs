@@ -1,5 +1,5 @@
 //! The quickstart end to end on a tiny plan: its JSON carries the CoT schedule, the number of
-//! iterations that trained the CoT branches, and every agent's ISR interval.
+//! iterations that trained the CoT branches, every agent's ISR interval and random's draws.
 
 mod common;
 
@@ -44,6 +44,18 @@ fn a_tiny_quickstart_reports_cot_updates_and_isr_intervals() {
         .filter(|n| n.ends_with(".partial"))
         .collect();
     assert!(partial.is_empty(), "staging files left: {partial:?}");
+    // Random's figures pool eight seeded draws of every test episode; the others run once.
+    let lines = |agent: &str| {
+        std::fs::read_to_string(out.join(format!("results_{agent}.jsonl")))
+            .unwrap()
+            .lines()
+            .count()
+    };
+    assert_eq!(v["agents"]["random"]["draws"], 8);
+    assert_eq!(lines("random"), 8 * lines("forward"));
+    for agent in ["forward", "oracle", "fantasyvln"] {
+        assert_eq!(v["agents"][agent]["draws"], 1, "{agent}");
+    }
     // The oracle succeeds on every subtask of every episode: no spread at all.
     assert_eq!(
         v["agents"]["oracle"]["ISR_ci"],

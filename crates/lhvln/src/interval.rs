@@ -4,7 +4,8 @@
 
 use rand::{Rng, SeedableRng};
 
-use crate::metrics::{accumulate, EpisodeRecord, IsrMode};
+use crate::metrics::{EpisodeRecord, IsrMode};
+use crate::EpisodeKind;
 
 /// Resamples of [`isr_interval`] unless told otherwise.
 pub const DEFAULT_RESAMPLES: usize = 2000;
@@ -76,18 +77,27 @@ pub fn bootstrap_isr(
 /// Per-episode `(successful subtasks, subtasks)` of the records' `result` bucket (every
 /// long-horizon episode), in episode-id order: a parallel evaluation writes its records in
 /// completion order, and the bootstrap, which draws episodes by index, must not depend on it.
+/// Records sharing an id are draws of one episode (a seeded agent run several times): their
+/// counts add up, so that a resample takes an episode with all its draws.
 pub fn subtask_counts(records: &[EpisodeRecord]) -> Vec<(usize, usize)> {
-    let mut by_id: Vec<&EpisodeRecord> = records.iter().collect();
-    by_id.sort_by(|a, b| a.episode.cmp(&b.episode));
-    accumulate(by_id)
-        .get("result")
-        .map(|m| {
-            m.subtask_outcomes()
-                .iter()
-                .map(|v| (v.iter().filter(|&&s| s).count(), v.len()))
-                .collect()
-        })
-        .unwrap_or_default()
+    let mut lh: Vec<&EpisodeRecord> = records
+        .iter()
+        .filter(|r| r.kind == EpisodeKind::Lh)
+        .collect();
+    lh.sort_by(|a, b| a.episode.cmp(&b.episode));
+    let mut out: Vec<(usize, usize)> = Vec::with_capacity(lh.len());
+    for (i, r) in lh.iter().enumerate() {
+        let ok = r.successes.iter().filter(|&&s| s).count();
+        let n = r.successes.len();
+        match out.last_mut() {
+            Some(last) if i > 0 && lh[i - 1].episode == r.episode => {
+                last.0 += ok;
+                last.1 += n;
+            }
+            _ => out.push((ok, n)),
+        }
+    }
+    out
 }
 
 /// The 95% bootstrap interval of the records' ISR (`result` bucket), [`DEFAULT_RESAMPLES`]
@@ -150,12 +160,12 @@ mod tests {
     /// wrote them in.
     #[test]
     fn the_interval_does_not_depend_on_the_record_order() {
-        use crate::{EpisodeKind, Robot};
+        use crate::Robot;
         let record = |i: usize| EpisodeRecord {
             episode: format!("ep-{i:03}"),
             kind: EpisodeKind::Lh,
             robot: Robot::Spot,
-            successes: vec![i % 3 == 0, i % 5 == 0],
+            successes: vec![i.is_multiple_of(3), i.is_multiple_of(5)],
             oracle_successes: vec![true; 2],
             navigation_steps: vec![20; 2],
             navigation_errors: vec![0.5; 2],
@@ -180,6 +190,40 @@ mod tests {
             bootstrap_isr(&raw, IsrMode::Micro, 0.95, DEFAULT_RESAMPLES, 4),
             want
         );
+    }
+
+    /// Records of one id are draws of one episode: a resample keeps them together, so a
+    /// second, identical draw of every episode leaves the interval as it was.
+    #[test]
+    fn draws_of_one_episode_are_resampled_together() {
+        use crate::Robot;
+        let record = |i: usize, draw: usize| EpisodeRecord {
+            episode: format!("ep-{i:03}"),
+            kind: EpisodeKind::Lh,
+            robot: Robot::Spot,
+            successes: vec![(i + draw).is_multiple_of(3), i.is_multiple_of(4)],
+            oracle_successes: vec![true; 2],
+            navigation_steps: vec![20; 2],
+            navigation_errors: vec![0.5; 2],
+            gt_step: vec![10; 2],
+            gt_path: vec![4.0; 2],
+            extra: Default::default(),
+        };
+        let one: Vec<EpisodeRecord> = (0..30).map(|i| record(i, 0)).collect();
+        let twice: Vec<EpisodeRecord> = one.iter().chain(&one).cloned().collect();
+        assert_eq!(subtask_counts(&twice).len(), 30);
+        assert_eq!(subtask_counts(&twice)[4], (2, 4));
+        assert_eq!(
+            isr_interval(&twice, IsrMode::Micro, 2),
+            isr_interval(&one, IsrMode::Micro, 2)
+        );
+        // Two different draws: each episode pools its four subtasks.
+        let two: Vec<EpisodeRecord> = (0..30).flat_map(|i| [record(i, 0), record(i, 1)]).collect();
+        let counts = subtask_counts(&two);
+        assert_eq!(counts.len(), 30);
+        assert_eq!(counts[0], (3, 4));
+        assert_eq!(counts[1], (0, 4));
+        assert_eq!(counts[2], (1, 4));
     }
 
     #[test]

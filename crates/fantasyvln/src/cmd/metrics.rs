@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use lhvln::metrics::{compute_buckets, format_table, IsrMode};
 use lhvln::results::read_results;
+use lhvln::EpisodeKind;
 
 /// Arguments of `fantasyvln metrics`.
 #[derive(clap::Args)]
@@ -64,9 +65,16 @@ pub fn print_buckets(
     } else {
         print!("{}", format_table(&buckets));
         if let Some((seed, ci)) = ci {
+            // Records sharing an id are draws of one episode, resampled together.
+            let episodes = lhvln::interval::subtask_counts(records).len();
+            let lh = records.iter().filter(|r| r.kind == EpisodeKind::Lh).count();
+            let draws = if lh > episodes {
+                format!(", {lh} records as their draws")
+            } else {
+                String::new()
+            };
             println!(
-                "ISR 95% interval over the {} episodes (bootstrap, seed {seed}): [{:.2}, {:.2}]",
-                records.len(),
+                "ISR 95% interval over the {episodes} episodes{draws} (bootstrap, seed {seed}): [{:.2}, {:.2}]",
                 100.0 * ci[0],
                 100.0 * ci[1]
             );

@@ -31,11 +31,11 @@ use umcot::vcot::VAR_PATCH_NUMS;
 use umcot::Mode;
 
 use super::quickstart::{
-    base_adapter, ensure_base, policy_options, quickstart_config, vqvae_encoder, Policy, BASE_HELP,
-    VQVAE_HELP,
+    base_adapter, ensure_base, policy_options, quickstart_config, vqvae_encoder, Decoding, Policy,
+    BASE_HELP, VQVAE_HELP,
 };
 use plan::{alignment_name, iterations, mode_names, passes, plan, Variant, TABLE_IDS};
-use runs::{ensure_eval, ensure_trained, ensure_var_samples, eval_stem, EvalAt};
+use runs::{decoding_tag, ensure_eval, ensure_trained, ensure_var_samples, eval_stem, EvalAt};
 
 mod plan;
 mod runs;
@@ -110,6 +110,9 @@ pub struct Args {
     /// Added to the trained policies' `stop` logit when they decode (0: plain arg-max).
     #[arg(long, default_value_t = super::quickstart::STOP_BIAS, allow_hyphen_values = true)]
     stop_bias: f32,
+    #[arg(long, default_value_t = super::quickstart::ACTIONS_PER_CALL,
+          help = super::quickstart::ACTIONS_PER_CALL_HELP)]
+    actions_per_call: usize,
     #[arg(long, default_value = "builtin", help = BASE_HELP)]
     base: String,
     /// Iterations between checkpoints of a run (where an interrupted run resumes from).
@@ -155,7 +158,14 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     let (variants, tables) = plan(&args.tables, &var_k);
     let vqvae = vqvae_encoder(args.vqvae.as_deref())?;
     let data_plan = args.data.plan(&vqvae)?;
-    let options = policy_options(args.temperature, args.stop_bias, args.data.seed)?;
+    let options = policy_options(
+        Decoding {
+            temperature: args.temperature,
+            stop_bias: args.stop_bias,
+            actions_per_call: args.actions_per_call,
+        },
+        args.data.seed,
+    )?;
     let base = base_adapter(&args.base, &args.out)?;
     let store_of = |v: &Variant| match v.var_k {
         None => args.out.join("samples"),
@@ -260,17 +270,6 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
                 }
             }
             for (decode, n) in evals {
-                let stem = eval_stem(&v.name, seed, decode, n);
-                let what = format!(
-                    "evaluating {} seed {seed}, decoded {}, on {n} test episodes",
-                    v.name,
-                    decode.name()
-                );
-                let res = cfg.train.out.join(format!("results_{stem}.jsonl"));
-                let summary = cfg
-                    .train
-                    .out
-                    .join(format!("eval_{}_{n}ep.json", decode.name()));
                 let policy = Policy {
                     model_dir: &model_dir,
                     options: PolicyOptions {
@@ -279,6 +278,18 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
                         ..options
                     },
                 };
+                let stem = eval_stem(&v.name, seed, &policy.options, n);
+                let what = format!(
+                    "evaluating {} seed {seed}, decoded {}, on {n} test episodes",
+                    v.name,
+                    decode.name()
+                );
+                let res = cfg.train.out.join(format!("results_{stem}.jsonl"));
+                let summary = cfg.train.out.join(format!(
+                    "eval_{}_{n}ep{}.json",
+                    decode.name(),
+                    decoding_tag(&policy.options)
+                ));
                 let at = EvalAt {
                     results: &res,
                     summary: &summary,

@@ -11,7 +11,10 @@ use umcot::train::{train, RunOptions, TrainConfig};
 use umcot::vcot::VarScales;
 use umcot::Mode;
 
-use crate::cmd::quickstart::{eval_agent, DataPlan, Policy};
+use umcot::policy::PolicyOptions;
+use umcot::prompt::WINDOW_SIZE;
+
+use crate::cmd::quickstart::{eval_agent, DataPlan, Policy, RANDOM_DRAWS};
 
 /// Prepares the train split with V-CoT scales 1..=k into `samples` unless a complete store is
 /// there (the quickstart's preparation otherwise).
@@ -103,8 +106,9 @@ pub(super) struct EvalAt<'a> {
     pub(super) summary: &'a Path,
 }
 
-/// Evaluates one agent unless `summary` holds its result; the summary (metrics with `ISR_ci`,
-/// APS, per-episode subtask counts) is written atomically once the evaluation is complete.
+/// Evaluates one agent unless `summary` holds its result with the draws the agent now gets
+/// (a summary without `draws` had one); the summary (metrics with `ISR_ci` and `draws`, APS,
+/// per-episode subtask counts) is written atomically once the evaluation is complete.
 pub(super) fn ensure_eval(
     data: &Path,
     episodes: &[Episode],
@@ -115,9 +119,13 @@ pub(super) fn ensure_eval(
     starting: &dyn Fn(),
 ) -> anyhow::Result<Value> {
     let EvalAt { results, summary } = at;
+    let draws = if agent == "random" { RANDOM_DRAWS } else { 1 };
     if let Ok(text) = std::fs::read_to_string(summary) {
-        return serde_json::from_str(&text)
-            .with_context(|| format!("parsing {}", summary.display()));
+        let v: Value = serde_json::from_str(&text)
+            .with_context(|| format!("parsing {}", summary.display()))?;
+        if v["test"]["draws"].as_u64().unwrap_or(1) == draws {
+            return Ok(v);
+        }
     }
     starting();
     let e = eval_agent(data, episodes, agent, policy, seed, results, true)?;
@@ -140,7 +148,76 @@ fn write_json(path: &Path, v: &Value) -> anyhow::Result<Value> {
     Ok(serde_json::from_str(&text)?)
 }
 
-/// The file stem of an evaluation: variant, seed, decoding, episodes.
-pub(super) fn eval_stem(v: &str, seed: u64, decode: Mode, n: usize) -> String {
-    format!("{v}_s{seed}_{}_{n}ep", decode.name())
+/// The file stem of an evaluation: variant, seed, decoding mode, episodes and
+/// [`decoding_tag`].
+pub(super) fn eval_stem(v: &str, seed: u64, options: &PolicyOptions, n: usize) -> String {
+    format!(
+        "{v}_s{seed}_{}_{n}ep{}",
+        options.mode.name(),
+        decoding_tag(options)
+    )
+}
+
+/// The decoding settings in an evaluation's file names, each only where it differs from the
+/// paper's (arg-max, no stop bias, whole chunks, the default CoT budget): a resumed ablation
+/// never reuses an evaluation made with other settings, and those made at the paper's keep
+/// their names.
+pub(super) fn decoding_tag(o: &PolicyOptions) -> String {
+    let paper = PolicyOptions::default();
+    let mut tag = String::new();
+    if o.temperature != paper.temperature {
+        tag += &format!("_t{}", o.temperature);
+    }
+    if o.stop_bias != paper.stop_bias {
+        tag += &format!("_sb{}", o.stop_bias);
+    }
+    if o.actions_per_call != WINDOW_SIZE {
+        tag += &format!("_apc{}", o.actions_per_call);
+    }
+    if o.mode != Mode::NonCot && o.max_cot_tokens != paper.max_cot_tokens {
+        tag += &format!("_tok{}", o.max_cot_tokens);
+    }
+    tag
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The paper's decoding keeps the names evaluations always had; any other setting is in
+    /// the name, so a resumed ablation with other flags evaluates afresh.
+    #[test]
+    fn every_decoding_setting_but_the_papers_is_in_the_file_names() {
+        let paper = PolicyOptions::default();
+        assert_eq!(eval_stem("paper", 2, &paper, 128), "paper_s2_non_cot_128ep");
+        let tag = |o: PolicyOptions| decoding_tag(&o);
+        assert_eq!(
+            tag(PolicyOptions {
+                actions_per_call: 1,
+                ..paper
+            }),
+            "_apc1"
+        );
+        assert_eq!(
+            tag(PolicyOptions {
+                stop_bias: 1.0,
+                temperature: 0.5,
+                ..paper
+            }),
+            "_t0.5_sb1"
+        );
+        // The CoT budget names only CoT decoding.
+        let short = PolicyOptions {
+            max_cot_tokens: 8,
+            ..paper
+        };
+        assert_eq!(tag(short), "");
+        assert_eq!(
+            tag(PolicyOptions {
+                mode: Mode::TCot,
+                ..short
+            }),
+            "_tok8"
+        );
+    }
 }

@@ -11,7 +11,7 @@ use umcot::Mode;
 use super::plan::{iterations, passes, TableSpec};
 use super::{Args, Budget};
 use crate::cmd::ablation_stats::{pooled_isr, verdict, SeedStats};
-use crate::cmd::quickstart::{metric_table, quickstart_config};
+use crate::cmd::quickstart::{metric_table, quickstart_config, RANDOM_DRAWS};
 
 /// The metrics aggregated per row (mean over seeds etc.).
 const METRICS: [&str; 8] = ["ISR", "SR", "CSR", "CGT", "TAR", "OSR", "SPL", "NE"];
@@ -204,6 +204,8 @@ fn header(
          Dataset: {} houses x {} tasks (preset {}, seed {}), {} training trajectories prepared; {n_full} test episodes. \
          Training: the tiny preset (the quickstart's settings), seeds {:?} (train and model seed).\n\n\
          Budget: {budget}.\n\n\
+         Decoding of the trained policies: temperature {}, stop bias {}, {} actions per call. \
+         Random: the mean of {RANDOM_DRAWS} seeded draws of every episode.\n\n\
          Intervals: per row, mean ± sample std over seeds and the 95% {interval_kind}; \
          `pooled` is the ISR of every seed's episodes together with its 95% bootstrap over those episodes \
          (the test split's spread only). An ordering holds when the intervals are disjoint.\n\n\
@@ -218,6 +220,9 @@ fn header(
             args.data.train_trajectories.to_string()
         },
         seeds,
+        args.temperature,
+        args.stop_bias,
+        args.actions_per_call,
         if n_cot < n_full {
             format!(
                 "\nTable 5 decodes explicit CoT, tens of times slower than non-CoT: every row of it (the implicit one too) \

@@ -21,20 +21,33 @@ pub fn alignment(name: &str) -> anyhow::Result<Alignment> {
 /// The quickstart's and the ablation's `--stop-bias` default.
 pub const STOP_BIAS: f32 = 0.0;
 
-/// The policy's decoding settings from `--temperature` (checked: finite, >= 0), `--stop-bias`
-/// (finite) and the seed.
-pub fn policy_options(
-    temperature: f64,
-    stop_bias: f32,
-    seed: u64,
-) -> anyhow::Result<PolicyOptions> {
+/// The quickstart's, the ablation's and `eval`'s `--actions-per-call` default: actions of each
+/// decided chunk executed before the policy is called again (5, the paper: the whole chunk open
+/// loop).
+pub const ACTIONS_PER_CALL: usize = 5;
+
+/// The trained policy's decoding flags.
+#[derive(Clone, Copy)]
+pub struct Decoding {
+    /// `--temperature` (checked: finite, >= 0).
+    pub temperature: f64,
+    /// `--stop-bias` (checked: finite).
+    pub stop_bias: f32,
+    /// `--actions-per-call` (checked: 1 to 5).
+    pub actions_per_call: usize,
+}
+
+/// The policy's decoding settings from its flags and the seed.
+pub fn policy_options(d: Decoding, seed: u64) -> anyhow::Result<PolicyOptions> {
     let opts = PolicyOptions {
-        temperature,
-        stop_bias,
+        temperature: d.temperature,
+        stop_bias: d.stop_bias,
+        actions_per_call: d.actions_per_call,
         seed,
         ..PolicyOptions::default()
     };
-    opts.validate().context("--temperature / --stop-bias")?;
+    opts.validate()
+        .context("--temperature / --stop-bias / --actions-per-call")?;
     Ok(opts)
 }
 

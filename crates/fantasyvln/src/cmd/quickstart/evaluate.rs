@@ -51,6 +51,8 @@ pub struct AgentEval {
     pub aps: f64,
     /// 95% percentile-bootstrap interval of ISR over episodes (seeded).
     pub isr_ci: [f64; 2],
+    /// Seeded draws per episode the metrics pool ([`RANDOM_DRAWS`] for `random`, else 1).
+    pub draws: u64,
 }
 
 impl AgentEval {
@@ -59,6 +61,7 @@ impl AgentEval {
         let mut v = serde_json::to_value(self.metrics)?;
         v["APS"] = json!(self.aps);
         v["ISR_ci"] = json!(self.isr_ci);
+        v["draws"] = json!(self.draws);
         Ok(v)
     }
 }
@@ -71,8 +74,15 @@ pub fn cot_updates(metrics: &Path) -> anyhow::Result<usize> {
         .count())
 }
 
-/// Evaluates one agent on `episodes` (`fantasyvln` is `policy`); returns the `result` bucket,
-/// the APS and the ISR interval (bootstrap seeded by `seed`).
+/// Seeded draws of the `random` agent on every episode (seeds `seed..seed + RANDOM_DRAWS`): its
+/// ISR is the mean over them and its interval resamples episodes with their draws together. One
+/// draw moves random's ISR by about a point either way (on the quickstart's seed-7 test split,
+/// ten draws span 6.7-10.1), twice that for a bar set at twice random's.
+pub const RANDOM_DRAWS: u64 = 8;
+
+/// Evaluates one agent on `episodes` (`fantasyvln` is `policy`; `random` runs
+/// [`RANDOM_DRAWS`] seeded draws into the one results file); returns the `result` bucket, the
+/// APS and the ISR interval (bootstrap seeded by `seed`).
 pub fn eval_agent(
     data: &Path,
     episodes: &[Episode],
@@ -85,19 +95,10 @@ pub fn eval_agent(
     let make_env = |ep: &Episode| -> anyhow::Result<Box<dyn Env>> {
         Ok(Box::new(housesim::HouseEnv::for_scene(data, &ep.scene)?))
     };
-    let make_agent = || -> anyhow::Result<Box<dyn Agent>> {
-        if name == "fantasyvln" {
-            Ok(Box::new(PolicyAgent::load(
-                policy.model_dir,
-                policy.options,
-            )?))
-        } else {
-            lhvln::agents::make_agent(name, seed)
-        }
-    };
+    let draws = if name == "random" { RANDOM_DRAWS } else { 1 };
     // Staged: a run that fails leaves an earlier `out` as it was.
     let writer = std::sync::Mutex::new(ResultsWriter::create_staged(out)?);
-    let bar = indicatif::ProgressBar::new(episodes.len() as u64);
+    let bar = indicatif::ProgressBar::new(draws * episodes.len() as u64);
     if !progress {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
@@ -106,28 +107,50 @@ pub fn eval_agent(
     } else {
         rayon::current_num_threads()
     };
-    let summary = evaluate(
-        episodes,
-        &make_env,
-        &make_agent,
-        &EvalOptions::default(),
-        jobs,
-        Some(&bar),
-        &|r| writer.lock().unwrap_or_else(|e| e.into_inner()).append(r),
-    )?;
+    let (mut records, mut actions, mut agent_seconds) = (Vec::new(), 0, 0.0);
+    for draw in 0..draws {
+        let make_agent = || -> anyhow::Result<Box<dyn Agent>> {
+            if name == "fantasyvln" {
+                Ok(Box::new(PolicyAgent::load(
+                    policy.model_dir,
+                    policy.options,
+                )?))
+            } else {
+                lhvln::agents::make_agent(name, seed + draw)
+            }
+        };
+        let summary = evaluate(
+            episodes,
+            &make_env,
+            &make_agent,
+            &EvalOptions::default(),
+            jobs,
+            Some(&bar),
+            &|r| writer.lock().unwrap_or_else(|e| e.into_inner()).append(r),
+        )?;
+        records.extend(summary.records);
+        actions += summary.actions;
+        agent_seconds += summary.agent_seconds;
+    }
     bar.finish_and_clear();
     writer
         .into_inner()
         .unwrap_or_else(|e| e.into_inner())
         .commit()?;
-    let buckets = compute_buckets(&summary.records, IsrMode::Micro);
+    let buckets = compute_buckets(&records, IsrMode::Micro);
     let m = buckets
         .get("result")
         .cloned()
         .context("no LH episode in the test split")?;
+    let aps = if agent_seconds > 0.0 {
+        actions as f64 / agent_seconds
+    } else {
+        0.0
+    };
     Ok(AgentEval {
         metrics: m,
-        aps: summary.aps(),
-        isr_ci: lhvln::interval::isr_interval(&summary.records, IsrMode::Micro, seed),
+        aps,
+        isr_ci: lhvln::interval::isr_interval(&records, IsrMode::Micro, seed),
+        draws,
     })
 }

@@ -3,8 +3,8 @@
 //! its training trajectories (template annotator, the shipped domain VAR tokenizer), fine-tune
 //! the `tiny` preset from the shipped perception base with cross-mode alignment (the CoT
 //! branches on every 4th iteration), and
-//! evaluate `random`, `forward`, `oracle` and the trained policy on the 128 test episodes, each
-//! ISR with its 95% bootstrap interval over episodes.
+//! evaluate `random` (eight seeded draws of each episode), `forward`, `oracle` and the trained
+//! policy on the 128 test episodes, each ISR with its 95% bootstrap interval over episodes.
 //!
 //! The files: `builtin` (the tokenizer and perception base built into the binary), `data` (the
 //! generated dataset and its samples), `config` (the training config and the policy's decoding
@@ -28,9 +28,11 @@ mod evaluate;
 // Only what other commands use is re-exported (this is a binary crate: an unused re-export
 // is a warning); the rest stays at its module's path.
 pub use builtin::{base_adapter, ensure_base, vqvae_encoder, BASE_HELP, VQVAE_HELP};
-pub use config::{alignment, policy_options, quickstart_config, STOP_BIAS};
+pub use config::{
+    alignment, policy_options, quickstart_config, Decoding, ACTIONS_PER_CALL, STOP_BIAS,
+};
 pub use data::{ensure_samples, DataArgs, DataPlan};
-pub use evaluate::{cot_updates, eval_agent, metric_table, Policy};
+pub use evaluate::{cot_updates, eval_agent, metric_table, Policy, RANDOM_DRAWS};
 
 /// Arguments of `fantasyvln quickstart`.
 #[derive(clap::Args)]
@@ -64,9 +66,16 @@ pub struct Args {
     /// paper's decoding).
     #[arg(long, default_value_t = STOP_BIAS, allow_hyphen_values = true)]
     stop_bias: f32,
+    #[arg(long, default_value_t = ACTIONS_PER_CALL, help = ACTIONS_PER_CALL_HELP)]
+    actions_per_call: usize,
     #[arg(long, default_value = "builtin", help = BASE_HELP)]
     base: String,
 }
+
+/// The help text of the `--actions-per-call` flags.
+pub const ACTIONS_PER_CALL_HELP: &str = "Actions of each decided chunk the policy executes before \
+    it is called again, 1 to 5 (5: the paper, the whole chunk open loop; 1 re-plans from fresh \
+    views after every action at five times the calls)";
 
 /// Runs `fantasyvln quickstart`.
 pub fn run(args: Args) -> anyhow::Result<i32> {
@@ -81,7 +90,14 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     // 1-2. Dataset and samples (every setting checked before anything is written).
     let vqvae = vqvae_encoder(args.vqvae.as_deref())?;
     let plan = args.data.plan(&vqvae)?;
-    let options = policy_options(args.temperature, args.stop_bias, args.data.seed)?;
+    let options = policy_options(
+        Decoding {
+            temperature: args.temperature,
+            stop_bias: args.stop_bias,
+            actions_per_call: args.actions_per_call,
+        },
+        args.data.seed,
+    )?;
     let samples = args.out.join("samples");
     let mut cfg = quickstart_config(
         &samples,
@@ -164,8 +180,12 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         print!("{}", metric_table(&table));
         for (name, v) in &agents {
             if let Some(ci) = v["ISR_ci"].as_array() {
+                let draws = match v["draws"].as_u64() {
+                    Some(n) if n > 1 => format!(" (the mean of {n} seeded draws of each)"),
+                    _ => String::new(),
+                };
                 println!(
-                    "{name:<24} ISR 95% interval over episodes: [{:.1}, {:.1}]",
+                    "{name:<24} ISR 95% interval over episodes: [{:.1}, {:.1}]{draws}",
                     100.0 * ci[0].as_f64().unwrap_or(f64::NAN),
                     100.0 * ci[1].as_f64().unwrap_or(f64::NAN)
                 );
