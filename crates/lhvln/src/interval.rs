@@ -156,23 +156,28 @@ mod tests {
         assert!((hi - (p + half)).abs() < 0.01, "{hi} vs {}", p + half);
     }
 
+    /// A long-horizon record of episode `ep-<i>` with these subtask outcomes.
+    fn lh_record(i: usize, successes: Vec<bool>) -> EpisodeRecord {
+        let n = successes.len();
+        EpisodeRecord {
+            episode: format!("ep-{i:03}"),
+            kind: EpisodeKind::Lh,
+            robot: crate::Robot::Spot,
+            successes,
+            oracle_successes: vec![true; n],
+            navigation_steps: vec![20; n],
+            navigation_errors: vec![0.5; n],
+            gt_step: vec![10; n],
+            gt_path: vec![4.0; n],
+            extra: Default::default(),
+        }
+    }
+
     /// The interval is a function of the episodes, not of the order a parallel evaluation
     /// wrote them in.
     #[test]
     fn the_interval_does_not_depend_on_the_record_order() {
-        use crate::Robot;
-        let record = |i: usize| EpisodeRecord {
-            episode: format!("ep-{i:03}"),
-            kind: EpisodeKind::Lh,
-            robot: Robot::Spot,
-            successes: vec![i.is_multiple_of(3), i.is_multiple_of(5)],
-            oracle_successes: vec![true; 2],
-            navigation_steps: vec![20; 2],
-            navigation_errors: vec![0.5; 2],
-            gt_step: vec![10; 2],
-            gt_path: vec![4.0; 2],
-            extra: Default::default(),
-        };
+        let record = |i: usize| lh_record(i, vec![i.is_multiple_of(3), i.is_multiple_of(5)]);
         let in_order: Vec<EpisodeRecord> = (0..40).map(record).collect();
         let mut shuffled = in_order.clone();
         shuffled.reverse();
@@ -196,18 +201,8 @@ mod tests {
     /// second, identical draw of every episode leaves the interval as it was.
     #[test]
     fn draws_of_one_episode_are_resampled_together() {
-        use crate::Robot;
-        let record = |i: usize, draw: usize| EpisodeRecord {
-            episode: format!("ep-{i:03}"),
-            kind: EpisodeKind::Lh,
-            robot: Robot::Spot,
-            successes: vec![(i + draw).is_multiple_of(3), i.is_multiple_of(4)],
-            oracle_successes: vec![true; 2],
-            navigation_steps: vec![20; 2],
-            navigation_errors: vec![0.5; 2],
-            gt_step: vec![10; 2],
-            gt_path: vec![4.0; 2],
-            extra: Default::default(),
+        let record = |i: usize, draw: usize| {
+            lh_record(i, vec![(i + draw).is_multiple_of(3), i.is_multiple_of(4)])
         };
         let one: Vec<EpisodeRecord> = (0..30).map(|i| record(i, 0)).collect();
         let twice: Vec<EpisodeRecord> = one.iter().chain(&one).cloned().collect();

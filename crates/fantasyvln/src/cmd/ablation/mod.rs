@@ -31,8 +31,8 @@ use umcot::vcot::VAR_PATCH_NUMS;
 use umcot::Mode;
 
 use super::quickstart::{
-    base_adapter, ensure_base, policy_options, quickstart_config, vqvae_encoder, Decoding, Policy,
-    BASE_HELP, VQVAE_HELP,
+    base_adapter, ensure_base, quickstart_config, vqvae_encoder, DecodingArgs, Policy, BASE_HELP,
+    VQVAE_HELP,
 };
 use plan::{alignment_name, iterations, mode_names, passes, plan, Variant, TABLE_IDS};
 use runs::{decoding_tag, ensure_eval, ensure_trained, ensure_var_samples, eval_stem, EvalAt};
@@ -104,15 +104,8 @@ pub struct Args {
     var_k: Vec<usize>,
     #[arg(long, help = VQVAE_HELP)]
     vqvae: Option<PathBuf>,
-    /// Decoding temperature of the trained policies (0: arg-max).
-    #[arg(long, default_value_t = 0.0, value_parser = super::flags::non_negative)]
-    temperature: f64,
-    /// Added to the trained policies' `stop` logit when they decode (0: plain arg-max).
-    #[arg(long, default_value_t = super::quickstart::STOP_BIAS, allow_hyphen_values = true)]
-    stop_bias: f32,
-    #[arg(long, default_value_t = super::quickstart::ACTIONS_PER_CALL,
-          help = super::quickstart::ACTIONS_PER_CALL_HELP)]
-    actions_per_call: usize,
+    #[command(flatten)]
+    decoding: DecodingArgs,
     #[arg(long, default_value = "builtin", help = BASE_HELP)]
     base: String,
     /// Iterations between checkpoints of a run (where an interrupted run resumes from).
@@ -158,14 +151,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     let (variants, tables) = plan(&args.tables, &var_k);
     let vqvae = vqvae_encoder(args.vqvae.as_deref())?;
     let data_plan = args.data.plan(&vqvae)?;
-    let options = policy_options(
-        Decoding {
-            temperature: args.temperature,
-            stop_bias: args.stop_bias,
-            actions_per_call: args.actions_per_call,
-        },
-        args.data.seed,
-    )?;
+    let options = args.decoding.options(args.data.seed)?;
     let base = base_adapter(&args.base, &args.out)?;
     let store_of = |v: &Variant| match v.var_k {
         None => args.out.join("samples"),

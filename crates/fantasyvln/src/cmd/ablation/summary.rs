@@ -220,9 +220,9 @@ fn header(
             args.data.train_trajectories.to_string()
         },
         seeds,
-        args.temperature,
-        args.stop_bias,
-        args.actions_per_call,
+        args.decoding.temperature,
+        args.decoding.stop_bias,
+        args.decoding.actions_per_call,
         if n_cot < n_full {
             format!(
                 "\nTable 5 decodes explicit CoT, tens of times slower than non-CoT: every row of it (the implicit one too) \

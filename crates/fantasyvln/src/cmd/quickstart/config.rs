@@ -21,34 +21,42 @@ pub fn alignment(name: &str) -> anyhow::Result<Alignment> {
 /// The quickstart's and the ablation's `--stop-bias` default.
 pub const STOP_BIAS: f32 = 0.0;
 
-/// The quickstart's, the ablation's and `eval`'s `--actions-per-call` default: actions of each
-/// decided chunk executed before the policy is called again (5, the paper: the whole chunk open
-/// loop).
+/// The quickstart's and the ablation's `--actions-per-call` default: actions of each decided
+/// chunk executed before the policy is called again (5, the paper: the whole chunk open loop).
 pub const ACTIONS_PER_CALL: usize = 5;
 
-/// The trained policy's decoding flags.
-#[derive(Clone, Copy)]
-pub struct Decoding {
-    /// `--temperature` (checked: finite, >= 0).
+/// The trained policy's decoding flags of the quickstart and the ablation.
+#[derive(clap::Args, Clone, Copy)]
+pub struct DecodingArgs {
+    /// Decoding temperature of the trained policy (0: arg-max).
+    #[arg(long, default_value_t = 0.0, value_parser = crate::cmd::flags::non_negative)]
     pub temperature: f64,
-    /// `--stop-bias` (checked: finite).
+    /// Added to the trained policy's `stop` logit when it decodes (0: plain arg-max, the
+    /// paper's decoding).
+    #[arg(long, default_value_t = STOP_BIAS, allow_hyphen_values = true)]
     pub stop_bias: f32,
-    /// `--actions-per-call` (checked: 1 to 5).
+    /// Actions of each decided chunk the policy executes before it is called again, 1 to 5
+    /// (5: the paper, the whole chunk open loop; 1 re-plans from fresh views after every
+    /// action, at up to five times the calls).
+    #[arg(long, default_value_t = ACTIONS_PER_CALL)]
     pub actions_per_call: usize,
 }
 
-/// The policy's decoding settings from its flags and the seed.
-pub fn policy_options(d: Decoding, seed: u64) -> anyhow::Result<PolicyOptions> {
-    let opts = PolicyOptions {
-        temperature: d.temperature,
-        stop_bias: d.stop_bias,
-        actions_per_call: d.actions_per_call,
-        seed,
-        ..PolicyOptions::default()
-    };
-    opts.validate()
-        .context("--temperature / --stop-bias / --actions-per-call")?;
-    Ok(opts)
+impl DecodingArgs {
+    /// The policy's decoding settings (checked: a finite temperature >= 0, a finite stop bias,
+    /// 1 to 5 actions per call), sampling seeded by `seed`.
+    pub fn options(&self, seed: u64) -> anyhow::Result<PolicyOptions> {
+        let opts = PolicyOptions {
+            temperature: self.temperature,
+            stop_bias: self.stop_bias,
+            actions_per_call: self.actions_per_call,
+            seed,
+            ..PolicyOptions::default()
+        };
+        opts.validate()
+            .context("--temperature / --stop-bias / --actions-per-call")?;
+        Ok(opts)
+    }
 }
 
 /// The quickstart's training config: the `tiny` preset on 56-pixel views (from the domain base

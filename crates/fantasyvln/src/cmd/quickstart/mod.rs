@@ -28,9 +28,7 @@ mod evaluate;
 // Only what other commands use is re-exported (this is a binary crate: an unused re-export
 // is a warning); the rest stays at its module's path.
 pub use builtin::{base_adapter, ensure_base, vqvae_encoder, BASE_HELP, VQVAE_HELP};
-pub use config::{
-    alignment, policy_options, quickstart_config, Decoding, ACTIONS_PER_CALL, STOP_BIAS,
-};
+pub use config::{alignment, quickstart_config, DecodingArgs};
 pub use data::{ensure_samples, DataArgs, DataPlan};
 pub use evaluate::{cot_updates, eval_agent, metric_table, Policy, RANDOM_DRAWS};
 
@@ -59,23 +57,11 @@ pub struct Args {
     /// non-CoT ones on a CPU).
     #[arg(long, default_value_t = 4)]
     cot_every: usize,
-    /// Decoding temperature of the trained policy (0: arg-max).
-    #[arg(long, default_value_t = 0.0)]
-    temperature: f64,
-    /// Added to the trained policy's `stop` logit when it decodes (0: plain arg-max, the
-    /// paper's decoding).
-    #[arg(long, default_value_t = STOP_BIAS, allow_hyphen_values = true)]
-    stop_bias: f32,
-    #[arg(long, default_value_t = ACTIONS_PER_CALL, help = ACTIONS_PER_CALL_HELP)]
-    actions_per_call: usize,
+    #[command(flatten)]
+    decoding: DecodingArgs,
     #[arg(long, default_value = "builtin", help = BASE_HELP)]
     base: String,
 }
-
-/// The help text of the `--actions-per-call` flags.
-pub const ACTIONS_PER_CALL_HELP: &str = "Actions of each decided chunk the policy executes before \
-    it is called again, 1 to 5 (5: the paper, the whole chunk open loop; 1 re-plans from fresh \
-    views after every action at five times the calls)";
 
 /// Runs `fantasyvln quickstart`.
 pub fn run(args: Args) -> anyhow::Result<i32> {
@@ -90,14 +76,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
     // 1-2. Dataset and samples (every setting checked before anything is written).
     let vqvae = vqvae_encoder(args.vqvae.as_deref())?;
     let plan = args.data.plan(&vqvae)?;
-    let options = policy_options(
-        Decoding {
-            temperature: args.temperature,
-            stop_bias: args.stop_bias,
-            actions_per_call: args.actions_per_call,
-        },
-        args.data.seed,
-    )?;
+    let options = args.decoding.options(args.data.seed)?;
     let samples = args.out.join("samples");
     let mut cfg = quickstart_config(
         &samples,
