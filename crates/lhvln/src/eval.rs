@@ -243,7 +243,7 @@ pub fn recorded_trace(r: &EpisodeRecord) -> anyhow::Result<Option<(Pose, Vec<Act
 }
 
 /// Totals of an evaluation run.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Default, Serialize)]
 pub struct EvalSummary {
     /// Records in episode order.
     #[serde(skip)]
@@ -257,6 +257,14 @@ pub struct EvalSummary {
 }
 
 impl EvalSummary {
+    /// Adds another run's records and totals to these (draws of a seeded agent pooled).
+    pub fn absorb(&mut self, other: EvalSummary) {
+        self.records.extend(other.records);
+        self.actions += other.actions;
+        self.agent_seconds += other.agent_seconds;
+        self.wall_seconds += other.wall_seconds;
+    }
+
     /// Actions executed per second of agent decision time (0 when no time was measured).
     pub fn aps(&self) -> f64 {
         if self.agent_seconds > 0.0 {

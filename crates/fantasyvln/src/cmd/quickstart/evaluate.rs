@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use anyhow::Context;
-use lhvln::eval::{evaluate, EvalOptions};
+use lhvln::eval::{evaluate, EvalOptions, EvalSummary};
 use lhvln::metrics::{compute_buckets, IsrMode};
 use lhvln::results::ResultsWriter;
 use lhvln::{Agent, Env, Episode};
@@ -107,7 +107,7 @@ pub fn eval_agent(
     } else {
         rayon::current_num_threads()
     };
-    let (mut records, mut actions, mut agent_seconds) = (Vec::new(), 0, 0.0);
+    let mut total = EvalSummary::default();
     for draw in 0..draws {
         let make_agent = || -> anyhow::Result<Box<dyn Agent>> {
             if name == "fantasyvln" {
@@ -128,29 +128,22 @@ pub fn eval_agent(
             Some(&bar),
             &|r| writer.lock().unwrap_or_else(|e| e.into_inner()).append(r),
         )?;
-        records.extend(summary.records);
-        actions += summary.actions;
-        agent_seconds += summary.agent_seconds;
+        total.absorb(summary);
     }
     bar.finish_and_clear();
     writer
         .into_inner()
         .unwrap_or_else(|e| e.into_inner())
         .commit()?;
-    let buckets = compute_buckets(&records, IsrMode::Micro);
+    let buckets = compute_buckets(&total.records, IsrMode::Micro);
     let m = buckets
         .get("result")
         .cloned()
         .context("no LH episode in the test split")?;
-    let aps = if agent_seconds > 0.0 {
-        actions as f64 / agent_seconds
-    } else {
-        0.0
-    };
     Ok(AgentEval {
         metrics: m,
-        aps,
-        isr_ci: lhvln::interval::isr_interval(&records, IsrMode::Micro, seed),
+        aps: total.aps(),
+        isr_ci: lhvln::interval::isr_interval(&total.records, IsrMode::Micro, seed),
         draws,
     })
 }
