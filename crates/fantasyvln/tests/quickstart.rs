@@ -10,7 +10,7 @@ fn a_tiny_quickstart_reports_cot_updates_and_isr_intervals() {
     let o = out.to_str().unwrap();
     let mut args = vec!["quickstart", "--out", o, "--json"];
     args.extend(common::TINY_PLAN);
-    args.extend(["--steps", "5", "--cot-every", "2"]);
+    args.extend(["--steps", "5", "--cot-every", "2", "--wise", "0.5"]);
     let run = common::run(&args);
     let v: serde_json::Value = serde_json::from_slice(&run.stdout).expect("one JSON object");
     let train = &v["train"];
@@ -44,6 +44,11 @@ fn a_tiny_quickstart_reports_cot_updates_and_isr_intervals() {
         .filter(|n| n.ends_with(".partial"))
         .collect();
     assert!(partial.is_empty(), "staging files left: {partial:?}");
+    // With --wise 0.5 the evaluated policy is the trained one halfway back to its start
+    // (WiSE-FT), a loadable checkpoint beside the run.
+    assert_eq!(train["wise"], 0.5);
+    assert!(out.join("run/wise-0.5/nav_model.json").is_file());
+    assert!(out.join("run/wise-0.5/adapter_model.safetensors").is_file());
     // Random's figures pool eight seeded draws of every test episode; the others run once.
     let lines = |agent: &str| {
         std::fs::read_to_string(out.join(format!("results_{agent}.jsonl")))

@@ -7,7 +7,8 @@
 //!
 //! One job a file: `spec` (the [`ModelSpec`] and its typed fields), `tiny` (the built-in
 //! preset's architecture), `base` (the base model, the tokenizer a saved directory holds, the
-//! domain base merged in), `batch` (batches of encoded sequences); this file is the network
+//! domain base merged in), `batch` (batches of encoded sequences), `wise` (WiSE-FT: a tuned
+//! policy moved back towards its start); this file is the network
 //! itself (build, load, save, embed frames, encode, logits).
 
 use std::collections::HashMap;
@@ -36,10 +37,12 @@ mod batch;
 use base::base_model;
 mod spec;
 mod tiny;
+mod wise;
 
 pub use batch::{build_batch, build_batch_as, BatchLayout, SeqBatch, SeqInput};
 pub use spec::{Init, ModelDtype, ModelSpec, Preset, MAX_IMAGE_SIDE};
 pub use tiny::{tiny_config, TINY_CONFIG};
+pub use wise::write_wise_checkpoint;
 
 /// The spec file of a checkpoint directory.
 pub const SPEC_FILE: &str = "nav_model.json";

@@ -247,7 +247,10 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
                 ));
                 return Ok(0);
             };
-            let model_dir = PathBuf::from(done["model_dir"].as_str().context("model_dir")?);
+            let trained = PathBuf::from(done["model_dir"].as_str().context("model_dir")?);
+            let model_dir = args
+                .decoding
+                .policy_dir(&trained, &args.decoding.wise_dir(&cfg.train.out))?;
             let mut evals: Vec<(Mode, usize)> = Vec::new();
             for r in tables.iter().flat_map(|t| &t.rows) {
                 let n = if r.cot_subset { n_cot } else { n_full };
@@ -264,7 +267,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
                         ..options
                     },
                 };
-                let stem = eval_stem(&v.name, seed, &policy.options, n);
+                let stem = eval_stem(&v.name, seed, &policy.options, args.decoding.wise, n);
                 let what = format!(
                     "evaluating {} seed {seed}, decoded {}, on {n} test episodes",
                     v.name,
@@ -274,7 +277,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
                 let summary = cfg.train.out.join(format!(
                     "eval_{}_{n}ep{}.json",
                     decode.name(),
-                    decoding_tag(&policy.options)
+                    decoding_tag(&policy.options, args.decoding.wise)
                 ));
                 let at = EvalAt {
                     results: &res,

@@ -150,21 +150,30 @@ fn write_json(path: &Path, v: &Value) -> anyhow::Result<Value> {
 
 /// The file stem of an evaluation: variant, seed, decoding mode, episodes and
 /// [`decoding_tag`].
-pub(super) fn eval_stem(v: &str, seed: u64, options: &PolicyOptions, n: usize) -> String {
+pub(super) fn eval_stem(
+    v: &str,
+    seed: u64,
+    options: &PolicyOptions,
+    wise: f64,
+    n: usize,
+) -> String {
     format!(
         "{v}_s{seed}_{}_{n}ep{}",
         options.mode.name(),
-        decoding_tag(options)
+        decoding_tag(options, wise)
     )
 }
 
-/// The decoding settings in an evaluation's file names, each only where it differs from the
-/// paper's (arg-max, no stop bias, whole chunks, the default CoT budget): a resumed ablation
-/// never reuses an evaluation made with other settings, and those made at the paper's keep
-/// their names.
-pub(super) fn decoding_tag(o: &PolicyOptions) -> String {
+/// The policy's settings in an evaluation's file names (its WiSE-FT `wise` and its decoding),
+/// each only where it differs from the paper's (the policy as trained, arg-max, no stop bias,
+/// whole chunks, the default CoT budget): a resumed ablation never reuses an evaluation made
+/// with other settings, and those made at the paper's keep their names.
+pub(super) fn decoding_tag(o: &PolicyOptions, wise: f64) -> String {
     let paper = PolicyOptions::default();
     let mut tag = String::new();
+    if wise != 1.0 {
+        tag += &format!("_wise{wise}");
+    }
     if o.temperature != paper.temperature {
         tag += &format!("_t{}", o.temperature);
     }
@@ -189,8 +198,15 @@ mod tests {
     #[test]
     fn every_decoding_setting_but_the_papers_is_in_the_file_names() {
         let paper = PolicyOptions::default();
-        assert_eq!(eval_stem("paper", 2, &paper, 128), "paper_s2_non_cot_128ep");
-        let tag = |o: PolicyOptions| decoding_tag(&o);
+        assert_eq!(
+            eval_stem("paper", 2, &paper, 1.0, 128),
+            "paper_s2_non_cot_128ep"
+        );
+        assert_eq!(
+            eval_stem("paper", 2, &paper, 0.5, 128),
+            "paper_s2_non_cot_128ep_wise0.5"
+        );
+        let tag = |o: PolicyOptions| decoding_tag(&o, 1.0);
         assert_eq!(
             tag(PolicyOptions {
                 actions_per_call: 1,

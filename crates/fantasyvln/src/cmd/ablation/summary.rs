@@ -204,7 +204,7 @@ fn header(
          Dataset: {} houses x {} tasks (preset {}, seed {}), {} training trajectories prepared; {n_full} test episodes. \
          Training: the tiny preset (the quickstart's settings), seeds {:?} (train and model seed).\n\n\
          Budget: {budget}.\n\n\
-         Decoding of the trained policies: temperature {}, stop bias {}, {} actions per call. \
+         The trained policies as evaluated: WiSE-FT {} (1: as trained), temperature {}, stop bias {}, {} actions per call. \
          Random: the mean of {RANDOM_DRAWS} seeded draws of every episode.\n\n\
          Intervals: per row, mean ± sample std over seeds and the 95% {interval_kind}; \
          `pooled` is the ISR of every seed's episodes together with its 95% bootstrap over those episodes \
@@ -220,6 +220,7 @@ fn header(
             args.data.train_trajectories.to_string()
         },
         seeds,
+        args.decoding.wise,
         args.decoding.temperature,
         args.decoding.stop_bias,
         args.decoding.actions_per_call,

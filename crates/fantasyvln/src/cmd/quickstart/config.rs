@@ -25,9 +25,20 @@ pub const STOP_BIAS: f32 = 0.0;
 /// chunk executed before the policy is called again (5, the paper: the whole chunk open loop).
 pub const ACTIONS_PER_CALL: usize = 5;
 
-/// The trained policy's decoding flags of the quickstart and the ablation.
+/// The quickstart's and the ablation's `--wise` default: 1, the policy as trained (WiSE-FT
+/// off; docs/EXPERIMENTS.md, thirteenth session, for the validation behind it).
+pub const WISE: f64 = 1.0;
+
+/// The trained policy's flags of the quickstart and the ablation: which weights are evaluated
+/// and how they decode.
 #[derive(clap::Args, Clone, Copy)]
 pub struct DecodingArgs {
+    /// WiSE-FT (Wortsman et al., 2022): the evaluated policy is the trained one moved back
+    /// towards the policy it started from, `start + WISE * (trained - start)` on the LoRA B
+    /// factors and the new token rows, written to `RUN/wise-WISE` (1: the policy as trained,
+    /// the paper)
+    #[arg(long, default_value_t = WISE)]
+    pub wise: f64,
     /// Decoding temperature of the trained policy (0: arg-max).
     #[arg(long, default_value_t = 0.0, value_parser = crate::cmd::flags::non_negative)]
     pub temperature: f64,
@@ -55,7 +66,28 @@ impl DecodingArgs {
         };
         opts.validate()
             .context("--temperature / --stop-bias / --actions-per-call")?;
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&self.wise),
+            "--wise {} must lie in [0, 1] (1: the policy as trained)",
+            self.wise
+        );
         Ok(opts)
+    }
+
+    /// The checkpoint to evaluate: `model_dir` itself at `--wise 1`, else its WiSE-FT policy,
+    /// written to `dir` (atomically; rewritten each time, it costs a model build).
+    pub fn policy_dir(&self, model_dir: &Path, dir: &Path) -> anyhow::Result<PathBuf> {
+        if self.wise >= 1.0 {
+            return Ok(model_dir.to_path_buf());
+        }
+        umcot::navmodel::write_wise_checkpoint(model_dir, self.wise, dir)
+            .with_context(|| format!("--wise {} of {}", self.wise, model_dir.display()))?;
+        Ok(dir.to_path_buf())
+    }
+
+    /// Where the WiSE-FT policy of a run in `run_dir` goes.
+    pub fn wise_dir(&self, run_dir: &Path) -> PathBuf {
+        run_dir.join(format!("wise-{}", self.wise))
     }
 }
 

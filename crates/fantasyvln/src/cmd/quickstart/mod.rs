@@ -113,9 +113,21 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
         report.initial_loss, report.final_loss
     ));
 
-    // 4. Evaluation on the test split.
+    // 4. Evaluation on the test split (of the WiSE-FT policy unless `--wise 1`).
+    let run_dir = args.out.join("run");
+    let policy_dir = args
+        .decoding
+        .policy_dir(&model_dir, &args.decoding.wise_dir(&run_dir))?;
+    if policy_dir != model_dir {
+        say(format!(
+            "policy: {} moved to {} of its way from the start (WiSE-FT, --wise), in {}",
+            model_dir.display(),
+            args.decoding.wise,
+            policy_dir.display()
+        ));
+    }
     let policy = Policy {
-        model_dir: &model_dir,
+        model_dir: &policy_dir,
         options,
     };
     let dataset = Dataset::open(&data)?;
@@ -152,6 +164,7 @@ pub fn run(args: Args) -> anyhow::Result<i32> {
                 "final_loss": report.final_loss,
                 "cot_every": args.cot_every,
                 "cot_updates": cot_updates,
+                "wise": args.decoding.wise,
             },
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
