@@ -25,9 +25,10 @@ pub const STOP_BIAS: f32 = 0.0;
 /// chunk executed before the policy is called again (5, the paper: the whole chunk open loop).
 pub const ACTIONS_PER_CALL: usize = 5;
 
-/// The quickstart's and the ablation's `--wise` default: 1, the policy as trained (WiSE-FT
-/// off; docs/EXPERIMENTS.md, thirteenth session, for the validation behind it).
-pub const WISE: f64 = 1.0;
+/// The quickstart's and the ablation's `--wise` default: the evaluated policy is the trained
+/// one moved halfway back to its start (WiSE-FT), chosen on three validation datasets over
+/// three training runs (docs/EXPERIMENTS.md, thirteenth session).
+pub const WISE: f64 = 0.5;
 
 /// The trained policy's flags of the quickstart and the ablation: which weights are evaluated
 /// and how they decode.
@@ -36,7 +37,8 @@ pub struct DecodingArgs {
     /// WiSE-FT (Wortsman et al., 2022): the evaluated policy is the trained one moved back
     /// towards the policy it started from, `start + WISE * (trained - start)` on the LoRA B
     /// factors and the new token rows, written to `RUN/wise-WISE` (1: the policy as trained,
-    /// the paper)
+    /// the paper; 0.5, the default, was chosen on validation: fine-tuning on one dataset's
+    /// houses overwrites part of what the base learnt in many)
     #[arg(long, default_value_t = WISE)]
     pub wise: f64,
     /// Decoding temperature of the trained policy (0: arg-max).
