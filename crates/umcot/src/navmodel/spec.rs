@@ -244,6 +244,18 @@ impl ModelSpec {
         }
     }
 
+    /// Whether `other` builds the same model: equal, with `base_adapter` compared as the folder
+    /// it names (a relative path resolved against the working directory), so that a run
+    /// recorded with a relative path resumes under the absolute one.
+    pub fn same_model(&self, other: &ModelSpec) -> bool {
+        fn resolved(s: &ModelSpec) -> ModelSpec {
+            let mut s = s.clone();
+            s.base_adapter = s.base_adapter.map(|p| std::path::absolute(&p).unwrap_or(p));
+            s
+        }
+        resolved(self) == resolved(other)
+    }
+
     /// The LoRA configuration: all linear layers of the language model (and, with
     /// `lora_vision`, every linear layer of the vision tower: patch embedding, attention,
     /// MLPs, merger, i.e. PEFT's `all-linear`).

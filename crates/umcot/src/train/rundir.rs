@@ -105,9 +105,25 @@ fn flat(v: &Value) -> BTreeMap<String, String> {
     out
 }
 
+/// The config with `model.base_adapter` resolved against the working directory: the base is
+/// the folder the path names, so a run recorded with a relative path is the same run under the
+/// absolute one.
+fn resolved(config: &Value) -> Value {
+    let mut v = config.clone();
+    if let Some(p) = v.pointer_mut("/model/base_adapter") {
+        if let Some(abs) = p.as_str().and_then(|s| std::path::absolute(s).ok()) {
+            *p = Value::String(abs.display().to_string());
+        }
+    }
+    v
+}
+
 /// The differences between a recorded run and this one, one readable line each.
 fn differences(before: &RunRecord, now: &RunRecord) -> Vec<String> {
-    let (a, b) = (flat(&before.config), flat(&now.config));
+    let (a, b) = (
+        flat(&resolved(&before.config)),
+        flat(&resolved(&now.config)),
+    );
     let mut out = Vec::new();
     for key in a.keys().chain(b.keys().filter(|k| !a.contains_key(*k))) {
         let (x, y) = (a.get(key), b.get(key));
@@ -276,4 +292,37 @@ pub fn newest_intact(ckpts: &CheckpointDir, device: &Device) -> Result<Option<Lo
         "--resume: no intact checkpoint to continue from:\n  {}",
         damaged.join("\n  ")
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::navmodel::ModelSpec;
+
+    /// A base named by a relative path is the same base under its absolute path (an older run
+    /// recorded the relative one); another folder is a difference.
+    #[test]
+    fn a_base_is_compared_as_the_folder_it_names() {
+        let record = |base: &str| RunRecord {
+            config: serde_json::json!({"model": {"preset": "tiny", "base_adapter": base}}),
+            store: StoreFingerprint {
+                samples: 1,
+                manifest_sha256: "0".repeat(64),
+                samples_sha256: "0".repeat(64),
+            },
+        };
+        let abs = std::path::absolute("out/perception_base").unwrap();
+        let abs = abs.to_str().unwrap();
+        assert!(differences(&record("out/perception_base"), &record(abs)).is_empty());
+        let diff = differences(&record("other/perception_base"), &record(abs));
+        assert_eq!(diff.len(), 1, "{diff:?}");
+        assert!(diff[0].starts_with("model.base_adapter"), "{diff:?}");
+
+        let spec = |base: &str| ModelSpec {
+            base_adapter: Some(base.into()),
+            ..ModelSpec::tiny(0)
+        };
+        assert!(spec("out/perception_base").same_model(&spec(abs)));
+        assert!(!spec("other/perception_base").same_model(&spec(abs)));
+    }
 }

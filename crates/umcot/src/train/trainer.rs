@@ -154,7 +154,7 @@ pub fn train_with(cfg: &TrainConfig, run: RunOptions, dist: &DistEnv) -> Result<
     };
     if opt_state.is_some() {
         ensure!(
-            nav.spec == cfg.model,
+            nav.spec.same_model(&cfg.model),
             "the checkpoint's model spec differs from the config's [model]"
         );
     }

@@ -118,7 +118,11 @@ pub struct Args {
 }
 
 /// Runs `fantasyvln ablation`.
-pub fn run(args: Args) -> anyhow::Result<i32> {
+pub fn run(mut args: Args) -> anyhow::Result<i32> {
+    // Absolute, so that the run's config (the base's folder above all) and so its checkpoints
+    // name the same files from any working directory.
+    args.out =
+        std::path::absolute(&args.out).with_context(|| format!("--out {}", args.out.display()))?;
     let t0 = Instant::now();
     let say = |msg: String| eprintln!("[{:>7.1}s] {msg}", t0.elapsed().as_secs_f64());
 

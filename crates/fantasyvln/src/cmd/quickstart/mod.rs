@@ -64,7 +64,11 @@ pub struct Args {
 }
 
 /// Runs `fantasyvln quickstart`.
-pub fn run(args: Args) -> anyhow::Result<i32> {
+pub fn run(mut args: Args) -> anyhow::Result<i32> {
+    // Absolute, so that the run's config (the base's folder above all) and so its checkpoints
+    // name the same files from any working directory.
+    args.out =
+        std::path::absolute(&args.out).with_context(|| format!("--out {}", args.out.display()))?;
     let t0 = Instant::now();
     let data = args.out.join("data");
     let say = |msg: String| {
