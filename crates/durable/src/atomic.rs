@@ -91,6 +91,26 @@ pub fn sync_tree(root: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Publishes the folder `dir` whole: `fill` writes it under the temporary sibling
+/// `.<name>.tmp` (one a killed run left is removed first), every file under it is fsynced, and
+/// it is renamed to `dir`, which must not exist yet, so `dir` is either absent or complete.
+pub fn publish_dir(dir: &Path, fill: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let parent = parent_of(dir);
+    std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    let name = dir
+        .file_name()
+        .with_context(|| format!("{} has no file name", dir.display()))?;
+    let tmp = parent.join(format!(".{}.tmp", name.to_string_lossy()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).with_context(|| format!("removing {}", tmp.display()))?;
+    }
+    fill(&tmp)?;
+    sync_tree(&tmp)?;
+    std::fs::rename(&tmp, dir).with_context(|| format!("moving {} into place", dir.display()))?;
+    sync_dir(parent);
+    Ok(())
+}
+
 /// Whether a file name is one of [`temp_path`]'s (or of the older helpers it replaced).
 pub fn is_temp_name(name: &str) -> bool {
     name.starts_with('.') && (name.contains(".tmp") || name.ends_with(".tmp"))
@@ -119,6 +139,32 @@ pub fn remove_temps(dir: &Path) -> Result<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A folder appears whole; a temporary one a killed run left is cleared first; a folder
+    /// already there is not replaced, and a failed fill publishes nothing.
+    #[test]
+    fn a_folder_is_published_whole_or_not_at_all() -> Result<()> {
+        let root = tempfile::tempdir()?;
+        let dir = root.path().join("out/data");
+        std::fs::create_dir_all(root.path().join("out/.data.tmp/stale"))?;
+        let fill = |tmp: &Path| -> Result<()> {
+            std::fs::create_dir_all(tmp.join("sub"))?;
+            Ok(std::fs::write(tmp.join("sub/a.txt"), b"one")?)
+        };
+        assert!(publish_dir(&dir, |tmp| {
+            fill(tmp)?;
+            anyhow::bail!("simulated failure")
+        })
+        .is_err());
+        assert!(!dir.exists());
+        publish_dir(&dir, fill)?;
+        assert_eq!(std::fs::read(dir.join("sub/a.txt"))?, b"one");
+        assert!(!dir.join("stale").exists());
+        assert!(!root.path().join("out/.data.tmp").exists());
+        assert!(publish_dir(&dir, fill).is_err());
+        assert_eq!(std::fs::read(dir.join("sub/a.txt"))?, b"one");
+        Ok(())
+    }
 
     #[test]
     fn a_failed_write_keeps_the_old_file_and_leaves_no_temp() -> Result<()> {

@@ -6,6 +6,7 @@ mod atomic;
 mod lock;
 
 pub use atomic::{
-    is_temp_name, remove_temps, sync_dir, sync_tree, temp_path, write_atomic, write_atomic_with,
+    is_temp_name, publish_dir, remove_temps, sync_dir, sync_tree, temp_path, write_atomic,
+    write_atomic_with,
 };
 pub use lock::OutputLock;

@@ -45,27 +45,19 @@ impl NavModel {
 }
 
 /// Writes the WiSE-FT policy of the checkpoint `model_dir` (a [`NavModel::save`] directory) at
-/// `alpha` into `out`, a loadable checkpoint directory: written beside it under a temporary
-/// name and renamed into place, so `out` is either absent, the old one or complete.
+/// `alpha` into `out`, a loadable checkpoint directory (published whole by
+/// [`durable::publish_dir`]: `out` is either absent or complete).
 pub fn write_wise_checkpoint(model_dir: &Path, alpha: f64, out: &Path) -> Result<()> {
     let device = Device::Cpu;
     let mut tuned = NavModel::load(model_dir, &device)?;
     let mut start = NavModel::new(&tuned.spec, &device)
         .with_context(|| format!("WiSE-FT: the fresh policy of {}", model_dir.display()))?;
     tuned.interpolate_towards(&mut start, alpha)?;
-    let parent = out.parent().unwrap_or(Path::new("."));
-    let name = out.file_name().context("WiSE-FT output has no file name")?;
-    let tmp = parent.join(format!(".tmp-{}", name.to_string_lossy()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).with_context(|| format!("removing {}", tmp.display()))?;
-    }
-    tuned.save(&tmp)?;
-    durable::sync_tree(&tmp)?;
+    // The policy is rewritten on every call (its checkpoint may have moved on).
     if out.exists() {
         std::fs::remove_dir_all(out).with_context(|| format!("removing {}", out.display()))?;
     }
-    std::fs::rename(&tmp, out).with_context(|| format!("renaming into {}", out.display()))?;
-    Ok(())
+    durable::publish_dir(out, |tmp| tuned.save(tmp))
 }
 
 #[cfg(test)]
@@ -135,6 +127,6 @@ mod tests {
         write_wise_checkpoint(&dir.path().join("tuned"), 1.0, &out).unwrap();
         let mut back = NavModel::load(&out, &device).unwrap();
         assert_eq!(values(&mut back), after);
-        assert!(!dir.path().join(".tmp-wise").exists());
+        assert!(!dir.path().join(".wise.tmp").exists());
     }
 }

@@ -110,16 +110,9 @@ pub fn ensure_dataset(
         size: 112,
         preset,
     };
-    let parent = data.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-    let tmp = parent.join(".data.tmp");
-    let _ = std::fs::remove_dir_all(&tmp);
-    housesim::dataset::generate(&tmp, &opts, &|_| {})?;
-    // Every file on disk before the rename publishes the folder (as for checkpoints).
-    durable::sync_tree(&tmp)?;
-    std::fs::rename(&tmp, data)
-        .with_context(|| format!("moving the dataset into {}", data.display()))?;
-    Ok(())
+    durable::publish_dir(data, |tmp| {
+        housesim::dataset::generate(tmp, &opts, &|_| {}).map(drop)
+    })
 }
 
 /// Prepares the train split's UM-CoT samples (template annotator, `plan`'s VAR tokenizer, seed
