@@ -53,3 +53,27 @@ fn spec_files_keep_their_strings() {
         assert!(e.contains("unknown variant"), "{e}");
     }
 }
+
+/// A base named by a relative path is recorded by its absolute one, so a checkpoint of the
+/// policy loads from any working directory (the shipped base, relative to this crate).
+#[test]
+fn a_relative_base_is_recorded_absolute() {
+    let rel = std::path::Path::new("../../assets/perception_base");
+    assert!(rel.is_relative() && rel.join("adapter_model.safetensors").is_file());
+    let spec = ModelSpec {
+        image_side: 56,
+        base_adapter: Some(rel.into()),
+        ..ModelSpec::tiny(0)
+    };
+    let model = NavModel::new(&spec, &Device::Cpu).unwrap();
+    let recorded = model.spec.base_adapter.clone().unwrap();
+    assert!(recorded.is_absolute(), "{}", recorded.display());
+    assert_eq!(
+        recorded.canonicalize().unwrap(),
+        rel.canonicalize().unwrap()
+    );
+    assert!(
+        model.spec.same_model(&spec),
+        "the run's own config still matches"
+    );
+}

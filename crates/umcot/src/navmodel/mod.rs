@@ -115,8 +115,18 @@ impl NavModel {
     ///
     /// A domain base (`spec.base_adapter`) that holds its tokenizer lends it to the new model,
     /// and its rows for the new tokens, when it has them, replace the mean (no noise): with the
-    /// adapters' zero delta the fresh policy computes what the base computes.
+    /// adapters' zero delta the fresh policy computes what the base computes. The base is
+    /// recorded by its absolute path, so the policy's checkpoints load from any working
+    /// directory.
     pub fn new(spec: &ModelSpec, device: &Device) -> Result<NavModel> {
+        let mut spec = spec.clone();
+        if let Some(dir) = &spec.base_adapter {
+            spec.base_adapter = Some(
+                std::path::absolute(dir)
+                    .with_context(|| format!("model.base_adapter {}", dir.display()))?,
+            );
+        }
+        let spec = &spec;
         Self::build(
             spec.clone(),
             device,
