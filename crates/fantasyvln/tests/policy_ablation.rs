@@ -56,6 +56,8 @@ fn quickstart_names_a_bad_setting_before_generating_data() {
         ("--preset", "castle", "castle"),
         ("--temperature", "-1", "--temperature"),
         ("--cot-every", "0", "cot_every"),
+        ("--ranks", "3", "--ranks 3"),
+        ("--ranks", "0", "--ranks 0"),
         ("--alignment", "best", "best"),
         ("--base", "/no/such/base", "--base /no/such/base"),
         ("--vqvae", "/no/such/vqvae.pth", "/no/such/vqvae.pth"),

@@ -18,6 +18,12 @@ fn a_tiny_quickstart_reports_cot_updates_and_isr_intervals() {
     assert_eq!(train["cot_every"], 2);
     // Iterations 1, 3 and 5 carry the CoT branches.
     assert_eq!(train["cot_updates"], 3);
+    // The iteration's 8 samples are split between two in-process ranks (the default), and the
+    // run records each rank's share.
+    assert_eq!(train["ranks"], 2);
+    let run_json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run/run.json")).unwrap()).unwrap();
+    assert_eq!(run_json["config"]["train"]["batch_size"], 4);
     for agent in ["random", "forward", "oracle", "fantasyvln"] {
         let a = &v["agents"][agent];
         let isr = a["ISR"].as_f64().unwrap();

@@ -35,6 +35,13 @@ pub struct RunArgs {
     /// Print the final report as JSON.
     #[arg(long)]
     json: bool,
+    /// Run as a data-parallel job of N threads of this process on the CPU (each rank takes
+    /// `batch_size * grad_accum` samples of every iteration, on its share of the cores; the
+    /// steps are those of one process with N times the accumulation). Faster for small models,
+    /// whose products do not share well between cores; a launcher's WORLD_SIZE is the way for
+    /// several processes or GPUs.
+    #[arg(long, default_value_t = 1, value_parser = super::flags::count)]
+    ranks: usize,
 }
 
 /// Flags of `fantasyvln train bench`.
@@ -90,16 +97,23 @@ fn run_training(args: RunArgs) -> anyhow::Result<i32> {
     // One rank of a data-parallel job when a launcher set WORLD_SIZE (torchrun --no-python,
     // SLURM); alone otherwise.
     let dist = umcot::train::dist::DistEnv::from_env()?;
-    let report = train_with(
-        &cfg,
-        RunOptions {
-            resume: args.resume,
-            progress: !args.json,
-            stop_after: None,
-            allow_config_change: args.allow_config_change,
-        },
-        &dist,
-    )?;
+    let run = RunOptions {
+        resume: args.resume,
+        progress: !args.json,
+        stop_after: None,
+        allow_config_change: args.allow_config_change,
+    };
+    let report = if args.ranks > 1 {
+        anyhow::ensure!(
+            dist.world_size == 1,
+            "--ranks {} runs the job in this process, but a launcher set WORLD_SIZE={}: use one",
+            args.ranks,
+            dist.world_size
+        );
+        umcot::train::dist::train_local(&cfg, args.ranks, run)?
+    } else {
+        train_with(&cfg, run, &dist)?
+    };
     if !dist.is_main() {
         // Rank 0 reports for the job.
     } else if args.json {

@@ -1,11 +1,13 @@
-//! Data-parallel training over loopback TCP: two ranks equal one process accumulating both
-//! micro-batches, and a run stopped at one world size resumes at another.
+//! Data-parallel training over loopback TCP (two ranks as threads of this process,
+//! `train_local`: the same rendezvous and all-reduce two processes use): two ranks equal one
+//! process accumulating both micro-batches, and a run stopped at one world size resumes at
+//! another.
 
 use std::path::Path;
 
 use anyhow::Result;
-use umcot::train::dist::DistEnv;
-use umcot::train::{train, train_with, Alignment, RunOptions, TrainConfig, TrainReport};
+use umcot::train::dist::train_local;
+use umcot::train::{train, Alignment, RunOptions};
 
 use crate::support::{config, synthetic_store};
 
@@ -28,41 +30,6 @@ fn losses_and_norms(metrics: &Path) -> Result<Vec<(usize, f64, Vec<f64>)>> {
         .collect()
 }
 
-/// A free loopback port for a rendezvous.
-fn free_port() -> u16 {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    l.local_addr().unwrap().port()
-}
-
-/// Runs `cfg` as a data-parallel job of `world` ranks (threads of this process, joined over
-/// loopback TCP: the same rendezvous and all-reduce two processes use); returns rank 0's report.
-fn train_ranks(cfg: &TrainConfig, world: usize, run: RunOptions) -> Result<TrainReport> {
-    let port = free_port();
-    let handles: Vec<_> = (0..world)
-        .map(|rank| {
-            let cfg = cfg.clone();
-            std::thread::spawn(move || {
-                let env = DistEnv {
-                    rank,
-                    world_size: world,
-                    local_rank: rank,
-                    master_addr: "127.0.0.1".into(),
-                    master_port: port - 1,
-                    rendezvous_port: port,
-                    timeout: std::time::Duration::from_secs(120),
-                    backend: Some("tcp".into()),
-                };
-                train_with(&cfg, run, &env)
-            })
-        })
-        .collect();
-    let mut reports: Vec<TrainReport> = Vec::new();
-    for h in handles {
-        reports.push(h.join().expect("rank thread panicked")?);
-    }
-    Ok(reports.swap_remove(0))
-}
-
 /// Data parallelism is gradient accumulation across processes: two ranks with one micro-batch
 /// each take the same steps as one process accumulating both micro-batches (the full-batch
 /// gradient of the trainer's loss, the mean of the micro-batch losses). Every iteration's loss
@@ -83,7 +50,7 @@ fn data_parallel_equals_accumulation_and_resumes_at_another_world_size() -> Resu
         c
     };
     let one = train(&with("one", 2), RunOptions::default())?;
-    let two = train_ranks(&with("two", 1), 2, RunOptions::default())?;
+    let two = train_local(&with("two", 1), 2, RunOptions::default())?;
     let (a, b) = (
         losses_and_norms(&one.metrics)?,
         losses_and_norms(&two.metrics)?,
@@ -106,7 +73,7 @@ fn data_parallel_equals_accumulation_and_resumes_at_another_world_size() -> Resu
     assert!(two.model_dir.is_some());
 
     // Two ranks for two iterations, then one process (grad_accum 2: the same global batch).
-    let part = train_ranks(
+    let part = train_local(
         &with("mixed", 1),
         2,
         RunOptions {
@@ -132,5 +99,27 @@ fn data_parallel_equals_accumulation_and_resumes_at_another_world_size() -> Resu
             "step {s}: loss {la} vs {lc} after the resume"
         );
     }
+    Ok(())
+}
+
+/// A rank that stops early takes the job down with it: here rank 0 cannot lock a run directory
+/// another job holds, after the ranks have met, and the job returns that error (rank 1's link
+/// closes with rank 0 instead of waiting for the timeout); nothing is written into the held
+/// directory.
+#[test]
+fn in_process_ranks_stop_with_the_first_failure() -> Result<()> {
+    let tmp = tempfile::tempdir()?;
+    let store = tmp.path().join("samples");
+    synthetic_store(&store, 8)?;
+    let out = tmp.path().join("held");
+    let mut cfg = config(&store, &out, 2, Alignment::Paper);
+    cfg.train.batch_size = 1;
+    std::fs::create_dir_all(&out)?;
+    let _held = umcot::train::rundir::lock(&out, "another job")?;
+    let err = train_local(&cfg, 2, RunOptions::default()).unwrap_err();
+    let text = format!("{err:#}");
+    assert!(text.contains("in-process rank 0 of 2"), "{text}");
+    assert!(text.contains("is in use"), "the lock is the reason: {text}");
+    assert!(!out.join("metrics.jsonl").exists());
     Ok(())
 }

@@ -31,8 +31,8 @@ use umcot::vcot::VAR_PATCH_NUMS;
 use umcot::Mode;
 
 use super::quickstart::{
-    base_adapter, ensure_base, quickstart_config, vqvae_encoder, DecodingArgs, Policy, BASE_HELP,
-    VQVAE_HELP,
+    base_adapter, ensure_base, quickstart_config, vqvae_encoder, DecodingArgs, Policy, RanksArgs,
+    BASE_HELP, VQVAE_HELP,
 };
 use plan::{alignment_name, iterations, mode_names, passes, plan, Variant, TABLE_IDS};
 use runs::{decoding_tag, ensure_eval, ensure_trained, ensure_var_samples, eval_stem, EvalAt};
@@ -106,6 +106,8 @@ pub struct Args {
     vqvae: Option<PathBuf>,
     #[command(flatten)]
     decoding: DecodingArgs,
+    #[command(flatten)]
+    ranks: RanksArgs,
     #[arg(long, default_value = "builtin", help = BASE_HELP)]
     base: String,
     /// Iterations between checkpoints of a run (where an interrupted run resumes from).
@@ -174,6 +176,7 @@ pub fn run(mut args: Args) -> anyhow::Result<i32> {
         cfg.train.seed = seed;
         cfg.model.seed = seed;
         cfg.train.checkpoint_every = args.checkpoint_every;
+        args.ranks.apply(&mut cfg)?;
         cfg.validate()
             .with_context(|| format!("variant {} seed {seed}", v.name))?;
         Ok(cfg)
@@ -243,7 +246,8 @@ pub fn run(mut args: Args) -> anyhow::Result<i32> {
                 "training {} seed {seed} ({}; {} iterations)",
                 v.name, v.what, cfg.train.steps
             );
-            let Some(done) = ensure_trained(&cfg, args.stop_after, &what, &say)? else {
+            let Some(done) = ensure_trained(&cfg, &args.ranks, args.stop_after, &what, &say)?
+            else {
                 say(format!(
                     "stopped {} seed {seed} after --stop-after {} iterations; rerun the same command to continue",
                     v.name,
@@ -310,7 +314,7 @@ pub fn run(mut args: Args) -> anyhow::Result<i32> {
                     "alignment": alignment_name(v.alignment),
                     "var_scales": v.var_k.map(|k| (1..=k).collect::<Vec<_>>()).unwrap_or(vec![4]),
                     "iterations": cfg.train.steps,
-                    "sample_passes": cfg.train.batch_size * passes(v.modes.len(), cfg.train.steps, args.cot_every),
+                    "sample_passes": cfg.train.batch_size * args.ranks.ranks * passes(v.modes.len(), cfg.train.steps, args.cot_every),
                     "run_dir": cfg.train.out,
                     "results": res,
                     "train": {

@@ -7,14 +7,14 @@ use anyhow::Context;
 use lhvln::Episode;
 use serde_json::{json, Value};
 use umcot::train::plots::read_metrics;
-use umcot::train::{train, RunOptions, TrainConfig};
+use umcot::train::{RunOptions, TrainConfig};
 use umcot::vcot::VarScales;
 use umcot::Mode;
 
 use umcot::policy::PolicyOptions;
 use umcot::prompt::WINDOW_SIZE;
 
-use crate::cmd::quickstart::{eval_agent, DataPlan, Policy, RANDOM_DRAWS};
+use crate::cmd::quickstart::{eval_agent, DataPlan, Policy, RanksArgs, RANDOM_DRAWS};
 
 /// Prepares the train split with V-CoT scales 1..=k into `samples` unless a complete store is
 /// there (the quickstart's preparation otherwise).
@@ -41,10 +41,11 @@ fn tail_mean(xs: &[f64], n: usize) -> Option<f64> {
     (!t.is_empty()).then(|| t.iter().sum::<f64>() / t.len() as f64)
 }
 
-/// Trains `cfg` unless its `train_done.json` records this config; `None` when `stop_after`
+/// Trains `cfg` on `ranks` unless its `train_done.json` records this config; `None` when `stop_after`
 /// stopped it early.
 pub(super) fn ensure_trained(
     cfg: &TrainConfig,
+    ranks: &RanksArgs,
     stop_after: Option<usize>,
     what: &str,
     say: &dyn Fn(String),
@@ -63,7 +64,7 @@ pub(super) fn ensure_trained(
         ));
     }
     say(what.to_string());
-    let report = train(
+    let report = ranks.train(
         cfg,
         RunOptions {
             resume: true,
@@ -84,7 +85,9 @@ pub(super) fn ensure_trained(
     let kl: Vec<f64> = recs.iter().filter_map(|r| r.align_kl).collect();
     let secs: f64 = recs
         .iter()
-        .map(|r| (cfg.train.batch_size * cfg.train.grad_accum) as f64 / r.samples_per_s)
+        .map(|r| {
+            (cfg.train.batch_size * cfg.train.grad_accum * ranks.ranks) as f64 / r.samples_per_s
+        })
         .sum();
     let done = json!({
         "config": config,

@@ -202,7 +202,8 @@ fn header(
     format!(
         "# fantasyvln ablation\n\n\
          Dataset: {} houses x {} tasks (preset {}, seed {}), {} training trajectories prepared; {n_full} test episodes. \
-         Training: the tiny preset (the quickstart's settings), seeds {:?} (train and model seed).\n\n\
+         Training: the tiny preset (the quickstart's settings), seeds {:?} (train and model seed), \
+         each iteration's {b} samples split between {} data-parallel ranks.\n\n\
          Budget: {budget}.\n\n\
          The trained policies as evaluated: WiSE-FT {} (1: as trained), temperature {}, stop bias {}, {} actions per call. \
          Random: the mean of {RANDOM_DRAWS} seeded draws of every episode.\n\n\
@@ -220,6 +221,7 @@ fn header(
             args.data.train_trajectories.to_string()
         },
         seeds,
+        args.ranks.ranks,
         args.decoding.wise,
         args.decoding.temperature,
         args.decoding.stop_bias,

@@ -93,6 +93,45 @@ impl DecodingArgs {
     }
 }
 
+/// The quickstart's and the ablation's `--ranks` default.
+pub const RANKS: usize = 2;
+
+/// How the quickstart's and the ablation's training uses the machine's cores.
+#[derive(clap::Args, Clone, Copy)]
+pub struct RanksArgs {
+    /// Data-parallel ranks each training runs as: threads of this process, each on its own
+    /// share of the cores, gradients summed over loopback TCP before every step. Each takes
+    /// its share of the iteration's 8 samples (1, 2, 4 or 8 ranks), so the steps are those of
+    /// 8 samples in `ranks` micro-batches whatever the machine. 2 by default: the tiny
+    /// model's products are too small to share between cores, and two ranks of one thread
+    /// train about twice as fast on 2 cores as one process on both
+    #[arg(long, default_value_t = RANKS)]
+    pub ranks: usize,
+}
+
+impl RanksArgs {
+    /// Splits `cfg`'s batch between the ranks (checked: they divide it).
+    pub fn apply(&self, cfg: &mut TrainConfig) -> anyhow::Result<()> {
+        let b = cfg.train.batch_size;
+        anyhow::ensure!(
+            self.ranks >= 1 && b.is_multiple_of(self.ranks),
+            "--ranks {} must divide the iteration's {b} samples (1, 2, 4 or 8)",
+            self.ranks
+        );
+        cfg.train.batch_size = b / self.ranks;
+        Ok(())
+    }
+
+    /// Trains `cfg` (already [`apply`](Self::apply)'d) on the ranks.
+    pub fn train(
+        &self,
+        cfg: &TrainConfig,
+        run: umcot::train::RunOptions,
+    ) -> anyhow::Result<umcot::train::TrainReport> {
+        umcot::train::dist::train_local(cfg, self.ranks, run)
+    }
+}
+
 /// The quickstart's training config: the `tiny` preset on 56-pixel views (from the domain base
 /// `base`, or random init), all four modes.
 pub fn quickstart_config(

@@ -2,7 +2,7 @@
 //! generate an arena dataset (160 one-room houses x 4 tasks), prepare UM-CoT samples of 112 of
 //! its training trajectories (template annotator, the shipped domain VAR tokenizer), fine-tune
 //! the `tiny` preset from the shipped perception base with cross-mode alignment (the CoT
-//! branches on every 4th iteration), and
+//! branches on every 4th iteration; two data-parallel ranks, threads of this process), and
 //! evaluate `random` (eight seeded draws of each episode), `forward`, `oracle` and the trained
 //! policy on the 128 test episodes, each ISR with its 95% bootstrap interval over episodes.
 //!
@@ -18,7 +18,7 @@ use std::time::Instant;
 use anyhow::Context;
 use lhvln::format::{Dataset, Split};
 use serde_json::json;
-use umcot::train::{train, RunOptions};
+use umcot::train::RunOptions;
 
 mod builtin;
 mod config;
@@ -28,7 +28,7 @@ mod evaluate;
 // Only what other commands use is re-exported (this is a binary crate: an unused re-export
 // is a warning); the rest stays at its module's path.
 pub use builtin::{base_adapter, ensure_base, vqvae_encoder, BASE_HELP, VQVAE_HELP};
-pub use config::{alignment, quickstart_config, DecodingArgs};
+pub use config::{alignment, quickstart_config, DecodingArgs, RanksArgs};
 pub use data::{ensure_samples, DataArgs, DataPlan};
 pub use evaluate::{cot_updates, eval_agent, metric_table, Policy, RANDOM_DRAWS};
 
@@ -59,6 +59,8 @@ pub struct Args {
     cot_every: usize,
     #[command(flatten)]
     decoding: DecodingArgs,
+    #[command(flatten)]
+    ranks: RanksArgs,
     #[arg(long, default_value = "builtin", help = BASE_HELP)]
     base: String,
 }
@@ -90,6 +92,7 @@ pub fn run(mut args: Args) -> anyhow::Result<i32> {
         base_adapter(&args.base, &args.out)?,
     );
     cfg.train.cot_every = args.cot_every;
+    args.ranks.apply(&mut cfg)?;
     cfg.validate()?;
     ensure_base(&args.base, &args.out)?;
     plan.ensure(&data, &samples, !args.json, &say)?;
@@ -99,7 +102,7 @@ pub fn run(mut args: Args) -> anyhow::Result<i32> {
         "training the tiny preset for {} iterations (alignment {})",
         args.steps, args.alignment
     ));
-    let report = train(
+    let report = args.ranks.train(
         &cfg,
         RunOptions {
             resume: true,
@@ -169,6 +172,7 @@ pub fn run(mut args: Args) -> anyhow::Result<i32> {
                 "cot_every": args.cot_every,
                 "cot_updates": cot_updates,
                 "wise": args.decoding.wise,
+                "ranks": args.ranks.ranks,
             },
         });
         println!("{}", serde_json::to_string_pretty(&out)?);

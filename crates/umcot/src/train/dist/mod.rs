@@ -26,13 +26,19 @@
 //! cursor counts global samples, so a run resumes at any world size. Perception pretraining
 //! (`crate::pretrain`) runs in one process only.
 //!
+//! [`train_local`] runs such a job as threads of one process (each rank its own rayon pool, the
+//! same rendezvous and TCP all-reduce over loopback): on the CPU, where the tiny preset's
+//! products are too small to share between cores, two ranks of one thread each train about
+//! twice as fast as one process on two cores.
+//!
 //! The files: `env` (the launcher's variables and the backend a rank joins), `collective` (the
 //! [`Collective`] trait and the reductions the trainer makes with it), `rendezvous` (the TCP
-//! links and their frames), `tcp` (the TCP backend) and `nccl` (the NCCL backend, with the
+//! links and their frames), `tcp` (the TCP backend), `local` (in-process ranks) and `nccl` (the NCCL backend, with the
 //! `nccl` feature).
 
 mod collective;
 mod env;
+mod local;
 #[cfg(feature = "nccl")]
 mod nccl;
 mod rendezvous;
@@ -40,5 +46,6 @@ mod tcp;
 
 pub use collective::{barrier, ensure_same, mean_stats, mean_values, Collective, Single};
 pub use env::DistEnv;
+pub use local::train_local;
 pub use rendezvous::{rendezvous, Links};
 pub use tcp::TcpGroup;

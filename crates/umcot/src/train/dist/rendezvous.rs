@@ -40,84 +40,108 @@ fn resolve(env: &DistEnv) -> Result<SocketAddr> {
 pub fn rendezvous(env: &DistEnv, payload: &[u8]) -> Result<Links> {
     let addr = resolve(env)?;
     let deadline = Instant::now() + env.timeout;
-    let world = env.world_size;
     if env.is_main() {
-        let listener = TcpListener::bind(addr).with_context(|| {
-            format!(
-                "rank 0: cannot listen on {addr} (MASTER_ADDR {:?}, port {}; set \
-                 FANTASYVLN_DIST_PORT for another)",
-                env.master_addr, env.rendezvous_port
-            )
-        })?;
-        listener.set_nonblocking(true)?;
-        let mut peers: Vec<Option<TcpStream>> = (1..world).map(|_| None).collect();
-        let mut joined = 0;
-        while joined < world - 1 {
-            match listener.accept() {
-                Ok((mut s, from)) => {
-                    s.set_nonblocking(false)?;
-                    setup(&s, env.timeout)?;
-                    let (rank, their_world) =
-                        read_hello(&mut s).with_context(|| format!("rank 0: a peer at {from}"))?;
-                    ensure!(
-                        their_world == world,
-                        "rank {rank} at {from} has WORLD_SIZE={their_world}, rank 0 has {world}"
-                    );
-                    ensure!(
-                        (1..world).contains(&rank),
-                        "a peer at {from} says it is rank {rank} (expected 1..{world})"
-                    );
-                    let slot = &mut peers[rank - 1];
-                    ensure!(slot.is_none(), "two peers say they are rank {rank}");
-                    *slot = Some(s);
-                    joined += 1;
-                }
-                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                    ensure!(
-                        Instant::now() < deadline,
-                        "rank 0: {joined} of {} peers joined within {:?} on {addr}",
-                        world - 1,
-                        env.timeout
-                    );
-                    std::thread::sleep(Duration::from_millis(20));
-                }
-                Err(e) => return Err(e).context(format!("rank 0: accepting on {addr}")),
-            }
-        }
-        let mut peers: Vec<TcpStream> = peers.into_iter().flatten().collect();
-        for s in &mut peers {
-            write_frame(s, payload)?;
-        }
-        Ok(Links {
-            peers,
-            payload: payload.to_vec(),
-        })
-    } else {
-        let mut s = loop {
-            match TcpStream::connect_timeout(&addr, Duration::from_secs(5)) {
-                Ok(s) => break s,
-                Err(e) => {
-                    if Instant::now() >= deadline {
-                        return Err(e).context(format!(
-                            "rank {}: rank 0 did not answer on {addr} within {:?}",
-                            env.rank, env.timeout
-                        ));
-                    }
-                    std::thread::sleep(Duration::from_millis(100));
-                }
-            }
+        let listener = match super::local::take_listener(env.rendezvous_port) {
+            Some(l) => l,
+            None => bind(addr, env)?,
         };
-        setup(&s, env.timeout)?;
-        s.write_all(MAGIC)?;
-        s.write_all(&(env.rank as u32).to_le_bytes())?;
-        s.write_all(&(world as u32).to_le_bytes())?;
-        let payload = read_frame(&mut s)
-            .with_context(|| format!("rank {}: reading rank 0's greeting", env.rank))?;
-        Ok(Links {
-            peers: vec![s],
-            payload,
-        })
+        listener.set_nonblocking(true)?;
+        accept_peers(env, &listener, addr, deadline, payload)
+    } else {
+        connect_to_main(env, addr, deadline)
     }
+}
+
+fn bind(addr: SocketAddr, env: &DistEnv) -> Result<TcpListener> {
+    TcpListener::bind(addr).with_context(|| {
+        format!(
+            "rank 0: cannot listen on {addr} (MASTER_ADDR {:?}, port {}; set \
+             FANTASYVLN_DIST_PORT for another)",
+            env.master_addr, env.rendezvous_port
+        )
+    })
+}
+
+/// Rank 0's half: accepts and checks every other rank, then sends them `payload`.
+fn accept_peers(
+    env: &DistEnv,
+    listener: &TcpListener,
+    addr: SocketAddr,
+    deadline: Instant,
+    payload: &[u8],
+) -> Result<Links> {
+    let world = env.world_size;
+    let mut peers: Vec<Option<TcpStream>> = (1..world).map(|_| None).collect();
+    let mut joined = 0;
+    while joined < world - 1 {
+        match listener.accept() {
+            Ok((mut s, from)) => {
+                s.set_nonblocking(false)?;
+                setup(&s, env.timeout)?;
+                let (rank, their_world) =
+                    read_hello(&mut s).with_context(|| format!("rank 0: a peer at {from}"))?;
+                ensure!(
+                    their_world == world,
+                    "rank {rank} at {from} has WORLD_SIZE={their_world}, rank 0 has {world}"
+                );
+                ensure!(
+                    (1..world).contains(&rank),
+                    "a peer at {from} says it is rank {rank} (expected 1..{world})"
+                );
+                let slot = &mut peers[rank - 1];
+                ensure!(slot.is_none(), "two peers say they are rank {rank}");
+                *slot = Some(s);
+                joined += 1;
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                ensure!(
+                    Instant::now() < deadline,
+                    "rank 0: {joined} of {} peers joined within {:?} on {addr}",
+                    world - 1,
+                    env.timeout
+                );
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            Err(e) => return Err(e).context(format!("rank 0: accepting on {addr}")),
+        }
+    }
+    let mut peers: Vec<TcpStream> = peers.into_iter().flatten().collect();
+    for s in &mut peers {
+        write_frame(s, payload)?;
+    }
+    Ok(Links {
+        peers,
+        payload: payload.to_vec(),
+    })
+}
+
+/// The other ranks' half: connects to rank 0 (retrying until `deadline`) and reads its payload.
+fn connect_to_main(env: &DistEnv, addr: SocketAddr, deadline: Instant) -> Result<Links> {
+    let world = env.world_size;
+    let mut s = loop {
+        match TcpStream::connect_timeout(&addr, Duration::from_secs(5)) {
+            Ok(s) => break s,
+            Err(e) => {
+                if Instant::now() >= deadline {
+                    return Err(e).context(format!(
+                        "rank {}: rank 0 did not answer on {addr} within {:?}",
+                        env.rank, env.timeout
+                    ));
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        }
+    };
+    setup(&s, env.timeout)?;
+    s.write_all(MAGIC)?;
+    s.write_all(&(env.rank as u32).to_le_bytes())?;
+    s.write_all(&(world as u32).to_le_bytes())?;
+    let payload = read_frame(&mut s)
+        .with_context(|| format!("rank {}: reading rank 0's greeting", env.rank))?;
+    Ok(Links {
+        peers: vec![s],
+        payload,
+    })
 }
 
 fn setup(s: &TcpStream, timeout: Duration) -> Result<()> {
