@@ -297,3 +297,42 @@ fn pretrain_refuses_a_data_parallel_launch() {
     );
     assert!(!out_dir.exists(), "nothing is written: {err}");
 }
+
+/// `train --ranks N` starts its own ranks: under a launcher's `WORLD_SIZE=2` it stops before
+/// anything runs, naming both.
+#[test]
+fn train_ranks_refuses_a_launchers_world_size() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run_dir = tmp.path().join("run");
+    let config = tmp.path().join("train.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[data]\nsamples = \"{}\"\n[train]\nout = \"{}\"\n",
+            tmp.path().join("samples").display(),
+            run_dir.display()
+        ),
+    )
+    .unwrap();
+    let out = common::bin()
+        .args([
+            "train",
+            "--config",
+            config.to_str().unwrap(),
+            "--ranks",
+            "2",
+        ])
+        .env("WORLD_SIZE", "2")
+        .env("RANK", "0")
+        .env("MASTER_ADDR", "127.0.0.1")
+        .env("MASTER_PORT", "29500")
+        .output()
+        .expect("running fantasyvln");
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("--ranks 2") && err.contains("WORLD_SIZE=2"),
+        "{err}"
+    );
+    assert!(!run_dir.exists(), "nothing is written: {err}");
+}
