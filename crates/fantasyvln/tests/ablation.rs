@@ -235,3 +235,23 @@ fn tables_selects_the_families_and_their_runs() {
     assert!(out.join("plots/table5_isr.png").exists());
     assert!(out.join("plots/tablevar_isr.png").exists());
 }
+
+/// An ablation begun in one process (`--ranks 1`, each iteration's 8 samples together) and
+/// continued at the default two ranks (4 + 4) is refused, and the error says how to continue it.
+#[test]
+fn an_ablation_from_one_process_says_to_continue_with_ranks_1() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("abl");
+    let plan = ["--tables", "3", "--seeds", "0"];
+    let mut first = tiny(&out, &plan);
+    first.extend(["--ranks", "1", "--stop-after", "1"].map(String::from));
+    let o = run(&first);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let again = tiny(&out, &plan);
+    let refs: Vec<&str> = again.iter().map(String::as_str).collect();
+    let err = common::run_err(&refs);
+    assert!(
+        err.contains("--ranks 1") && err.contains("one process of 8 samples"),
+        "{err}"
+    );
+}

@@ -64,15 +64,28 @@ pub(super) fn ensure_trained(
         ));
     }
     say(what.to_string());
-    let report = ranks.train(
-        cfg,
-        RunOptions {
-            resume: true,
-            progress: true,
-            stop_after,
-            allow_config_change: false,
-        },
-    )?;
+    let report = ranks
+        .train(
+            cfg,
+            RunOptions {
+                resume: true,
+                progress: true,
+                stop_after,
+                allow_config_change: false,
+            },
+        )
+        .map_err(|e| match recorded_batch(&cfg.train.out) {
+            // An ablation begun before `--ranks` trained each iteration's samples in one
+            // process: say how to continue it rather than only that the batch differs.
+            Some(b) if ranks.ranks > 1 && b == cfg.train.batch_size * ranks.ranks => {
+                e.context(format!(
+                    "{} was trained in one process of {b} samples an iteration; continue this \
+                     ablation with --ranks 1 (or start it afresh in another --out)",
+                    cfg.train.out.display()
+                ))
+            }
+            _ => e,
+        })?;
     if report.steps < cfg.train.steps {
         return Ok(None);
     }
@@ -101,6 +114,15 @@ pub(super) fn ensure_trained(
         "train_seconds": secs,
     });
     Ok(Some(write_json(&marker, &done)?))
+}
+
+/// The per-rank batch a run directory's `run.json` records, if it has one.
+fn recorded_batch(run_dir: &Path) -> Option<usize> {
+    let text = std::fs::read_to_string(run_dir.join("run.json")).ok()?;
+    let v: Value = serde_json::from_str(&text).ok()?;
+    v["config"]["train"]["batch_size"]
+        .as_u64()
+        .map(|b| b as usize)
 }
 
 /// Where an evaluation writes: its results file and, once complete, its summary.
