@@ -269,20 +269,11 @@ fn every_long_job_refuses_an_output_in_use_naming_the_holder() {
     }
 }
 
-/// `pretrain` runs in one process: under a launcher's `WORLD_SIZE=2` it stops before anything
-/// runs, with one line naming the variable (only `train` is data-parallel).
-#[test]
-fn pretrain_refuses_a_data_parallel_launch() {
-    let tmp = tempfile::tempdir().unwrap();
-    let out_dir = tmp.path().join("run");
+/// Runs `fantasyvln args` as rank 0 of a launcher's two-process job (`WORLD_SIZE=2`), expects
+/// exit status 2 and returns its stderr.
+fn refused_under_a_launcher(args: &[&str]) -> String {
     let out = common::bin()
-        .args([
-            "pretrain",
-            "--out",
-            out_dir.to_str().unwrap(),
-            "--steps",
-            "1",
-        ])
+        .args(args)
         .env("WORLD_SIZE", "2")
         .env("RANK", "0")
         .env("MASTER_ADDR", "127.0.0.1")
@@ -290,7 +281,18 @@ fn pretrain_refuses_a_data_parallel_launch() {
         .output()
         .expect("running fantasyvln");
     let err = String::from_utf8_lossy(&out.stderr).to_string();
-    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+    err
+}
+
+/// `pretrain` runs in one process: under a launcher's `WORLD_SIZE=2` it stops before anything
+/// runs, with one line naming the variable (only `train` is data-parallel).
+#[test]
+fn pretrain_refuses_a_data_parallel_launch() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out_dir = tmp.path().join("run");
+    let o = out_dir.to_str().unwrap();
+    let err = refused_under_a_launcher(&["pretrain", "--out", o, "--steps", "1"]);
     assert!(
         err.contains("WORLD_SIZE=2") && err.contains("one process"),
         "{err}"
@@ -314,22 +316,8 @@ fn train_ranks_refuses_a_launchers_world_size() {
         ),
     )
     .unwrap();
-    let out = common::bin()
-        .args([
-            "train",
-            "--config",
-            config.to_str().unwrap(),
-            "--ranks",
-            "2",
-        ])
-        .env("WORLD_SIZE", "2")
-        .env("RANK", "0")
-        .env("MASTER_ADDR", "127.0.0.1")
-        .env("MASTER_PORT", "29500")
-        .output()
-        .expect("running fantasyvln");
-    let err = String::from_utf8_lossy(&out.stderr).to_string();
-    assert_eq!(out.status.code(), Some(2), "{err}");
+    let c = config.to_str().unwrap();
+    let err = refused_under_a_launcher(&["train", "--config", c, "--ranks", "2"]);
     assert!(
         err.contains("--ranks 2") && err.contains("WORLD_SIZE=2"),
         "{err}"

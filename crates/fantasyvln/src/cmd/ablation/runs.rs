@@ -118,7 +118,7 @@ pub(super) fn ensure_trained(
 
 /// The per-rank batch a run directory's `run.json` records, if it has one.
 fn recorded_batch(run_dir: &Path) -> Option<usize> {
-    let text = std::fs::read_to_string(run_dir.join("run.json")).ok()?;
+    let text = std::fs::read_to_string(run_dir.join(umcot::train::rundir::RUN_FILE)).ok()?;
     let v: Value = serde_json::from_str(&text).ok()?;
     v["config"]["train"]["batch_size"]
         .as_u64()

@@ -52,6 +52,7 @@ pub fn rendezvous(env: &DistEnv, payload: &[u8]) -> Result<Links> {
     }
 }
 
+/// Rank 0's listener on `addr` (a launched job; an in-process one has it bound already).
 fn bind(addr: SocketAddr, env: &DistEnv) -> Result<TcpListener> {
     TcpListener::bind(addr).with_context(|| {
         format!(
